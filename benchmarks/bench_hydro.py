@@ -1,0 +1,167 @@
+"""Hydro RHS and step throughput (particle-updates per second), compile time, peak memory.
+
+    python benchmarks/bench_hydro.py --n 10000 100000 [--x64] [--jaxmd]
+
+Particles: a jittered cubic lattice (jitter 0.1 dx, seeded) of ideal gas at rest with
+small random velocities, in a periodic unit cube, h = 1.2 dx, so ~56 neighbours lie within
+2h (the jax-notes setup).  Each N runs in its own process so that the peak RSS
+(``ru_maxrss``) belongs to that N alone.  Figures printed:
+
+* build: one neighbour-list build (s) and its compile time;
+* rhs: particle-updates/s of one RHS over a prebuilt list (N / time);
+* step: particle-steps/s of whole predictor-corrector steps in the compiled
+  loop, neighbour rebuilds amortised in (skin 0.2, rebuilt when stale);
+* jax-md (``--jaxmd``, if installed): its neighbour_list update + the same
+  density sum, per update, and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def run_one(n: int, x64: bool, jaxmd: bool, steps: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", x64)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxsph import neighbors
+    from jaxsph.equations import Hydro, TimeStepCriteria
+    from jaxsph.integrate import PredictorCorrector
+    from jaxsph.materials import MaterialSet, gas
+    from jaxsph.simulate import advance
+    from jaxsph.space import periodic_box
+    from jaxsph.state import make_state
+
+    side = int(round(n ** (1 / 3)))
+    n = side**3
+    dx = 1.0 / side
+    rng = np.random.default_rng(0)
+    g = (np.arange(side) + 0.5) * dx
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    x = x + rng.uniform(-0.1 * dx, 0.1 * dx, x.shape)
+    v = rng.normal(0, 0.01, x.shape)
+    state = make_state(x, v, dx**3, 1.0, 1.0, 1.2 * dx)
+    model = Hydro(MaterialSet((gas(5 / 3),)), space=periodic_box((0, 0, 0), (1, 1, 1)),
+                  timestep=TimeStepCriteria(courant=0.3))
+    out = {"n": n, "dtype": "float64" if x64 else "float32"}
+
+    t0 = time.perf_counter()
+    spec, nl = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=0.2)
+    out["allocate_s"] = time.perf_counter() - t0
+    out["mean_neighbours_in_list"] = float(jnp.mean(nl.count))
+    out["max_neighbours"] = spec.max_neighbors
+
+    def timeit(fn, reps=3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(fn())
+        return first, (time.perf_counter() - t0) / reps
+
+    build = jax.jit(lambda x: neighbors.build(spec, model.space, x, state.h, state.active))
+    first, per = timeit(lambda: build(state.x))
+    out["build_compile_s"], out["build_s"] = first - per, per
+    rhs = jax.jit(lambda s, l: model.rhs(s, l))
+    first, per = timeit(lambda: rhs(state, nl))
+    out["rhs_compile_s"], out["rhs_s"] = first - per, per
+    out["rhs_updates_per_s"] = n / per
+    # in-list pairs per second (K slots actually holding a neighbour)
+    out["rhs_pairs_per_s"] = float(jnp.sum(nl.count)) / per
+
+    stepper = PredictorCorrector()
+    carry = stepper.init(model, state, nl)
+    t = jnp.zeros((), state.x.dtype)
+    args = (model, stepper, spec, state, nl, carry, t, 1e30, steps, jnp.int32(0))
+    t0 = time.perf_counter()
+    res = advance(*args)
+    jax.block_until_ready(res)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s2, nl2, c2, st = advance(*args)
+    jax.block_until_ready(st.t)
+    wall = time.perf_counter() - t0
+    out["step_compile_s"] = first - wall
+    out["steps"] = int(st.step)
+    out["step_rebuilds"] = int(st.rebuilds)
+    out["particle_steps_per_s"] = n * int(st.step) / wall
+
+    if jaxmd:
+        try:
+            from jax_md import partition, space
+
+            disp, _ = space.periodic(1.0)
+            rc = 2 * 1.2 * dx
+            box = 1.0
+            nf = partition.neighbor_list(disp, box, rc, dr_threshold=0.0, format=partition.Dense,
+                                         capacity_multiplier=1.25, disable_cell_list=False)
+            xj = jnp.asarray(x, state.x.dtype)
+            nbrs = nf.allocate(xj)
+            kern = model.kernel
+
+            @jax.jit
+            def md_update_and_density(xx, nbrs):
+                nbrs = nbrs.update(xx)
+                idx = nbrs.idx
+                mask = idx < xx.shape[0]
+                j = jnp.where(mask, idx, 0)
+                d = xx[:, None, :] - xx[j]
+                r = jnp.sqrt(jnp.sum(d * d, -1) + 1e-30)
+                w = jnp.where(mask, kern.w(r, 1.2 * dx), 0.0)
+                return nbrs, jnp.sum(w, 1) * dx**3
+
+            first, per = timeit(lambda: md_update_and_density(xj, nbrs))
+            out["jaxmd_update_density_s"] = per
+            out["jaxmd_updates_per_s"] = n / per
+            out["ratio_step_vs_jaxmd"] = out["particle_steps_per_s"] / out["jaxmd_updates_per_s"]
+            out["ratio_rhs_vs_jaxmd"] = out["rhs_updates_per_s"] / out["jaxmd_updates_per_s"]
+        except Exception as exc:  # the peer is optional
+            out["jaxmd_error"] = repr(exc)[:200]
+    out["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[10_000, 100_000])
+    ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    ap.add_argument("--jaxmd", action="store_true", help="also time jax-md's neighbour list + density sum")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.one:
+        print(json.dumps(run_one(a.n[0], a.x64, a.jaxmd, a.steps)))
+        return
+    for n in a.n:
+        cmd = [sys.executable, __file__, "--one", "--n", str(n), "--steps", str(a.steps)]
+        cmd += ["--x64"] if a.x64 else []
+        cmd += ["--jaxmd"] if a.jaxmd else []
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            print(f"N={n}: failed\n{res.stderr[-2000:]}")
+            continue
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        print(f"N={r['n']:>8} {r['dtype']}: rhs {r['rhs_updates_per_s']:.3e} updates/s "
+              f"({r['rhs_pairs_per_s']:.2e} pairs/s, {r['mean_neighbours_in_list']:.0f} nbrs/list, K={r['max_neighbours']}); "
+              f"build {r['build_s']:.3f} s; step {r['particle_steps_per_s']:.3e} particle-steps/s "
+              f"({r['steps']} steps, {r['step_rebuilds']} rebuilds); compile rhs {r['rhs_compile_s']:.1f} s, "
+              f"step {r['step_compile_s']:.1f} s; peak RSS {r['peak_rss_MiB']:.0f} MiB")
+        if "jaxmd_updates_per_s" in r:
+            print(f"           jax-md update+density {r['jaxmd_updates_per_s']:.3e} updates/s; "
+                  f"ratio step/jax-md {r['ratio_step_vs_jaxmd']:.1f}, rhs/jax-md {r['ratio_rhs_vs_jaxmd']:.1f}")
+        elif "jaxmd_error" in r:
+            print(f"           jax-md: {r['jaxmd_error']}")
+        print("           " + json.dumps(r))
+
+
+if __name__ == "__main__":
+    main()

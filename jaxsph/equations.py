@@ -1,0 +1,286 @@
+"""SPH equation terms and the right-hand side they compose into.
+
+Each term is a small module that, for one pair (i, j), adds its share to the
+derivative accumulators (``drho``, ``dv0..2``, ``du``, ``divv``).  All terms of
+a model are evaluated inside one pair loop (``pairs.pair_sum``) so the
+neighbour fields are gathered once; adding a physics option means adding a
+term, never a copy of the loop.
+
+Conventions: ``h`` is the textbook smoothing length (kernel support 2h), the
+pair smoothing length is h_ij = (h_i + h_j)/2, ``grad W`` is the gradient with
+respect to x_i of W(|x_i - x_j|, h_ij), which is antisymmetric in (i, j); the
+stress is sigma = -P I (+ S for solids, next model).  The pairwise forms
+below conserve linear momentum exactly and total energy exactly in the
+semi-discrete system (physics-notes 2.2-2.3):
+
+    drho_i/dt = rho_i sum_j (m_j/rho_j) v_ij . grad W            (seed, Randles & Libersky)
+    dv_i/dt   = -sum_j m_j (P_i/rho_i^2 + P_j/rho_j^2 + Pi_ij) grad W
+    du_i/dt   = 1/2 sum_j m_j (P_i/rho_i^2 + P_j/rho_j^2 + Pi_ij) v_ij . grad W
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .kernels import CubicSpline
+from .materials import MaterialSet
+from .neighbors import NeighborList
+from .pairs import pair_sum
+from .space import Space
+from .state import Fields, ParticleState
+
+OUTPUTS = ("drho", "dv0", "dv1", "dv2", "du", "divv")
+
+
+class Pair(eqx.Module):
+    """Geometry and fields of one (broadcast) pair, computed once for all terms."""
+
+    i: dict
+    j: dict
+    d: tuple  # x_i - x_j (minimum image), m
+    r: jax.Array
+    r2: jax.Array
+    hij: jax.Array
+    gw: tuple  # grad_i W_ij, m^-4
+    vij: tuple
+    vdotr: jax.Array
+    vdotgw: jax.Array
+
+
+def make_pair(space: Space, kernel: CubicSpline, ai: dict, bj: dict) -> Pair:
+    d = tuple(space.wrap_component(ai[f"x{a}"] - bj[f"x{a}"], a) for a in range(3))
+    r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    # The padded self-pair has r = 0: keep value and derivative finite there.
+    r = jnp.sqrt(jnp.maximum(r2, jnp.finfo(r2.dtype).tiny ** 0.5))
+    hij = 0.5 * (ai["h"] + bj["h"])
+    f = kernel.dwdr(r, hij) / r
+    gw = tuple(f * da for da in d)
+    vij = tuple(ai[f"v{a}"] - bj[f"v{a}"] for a in range(3))
+    vdotr = vij[0] * d[0] + vij[1] * d[1] + vij[2] * d[2]
+    vdotgw = vij[0] * gw[0] + vij[1] * gw[1] + vij[2] * gw[2]
+    return Pair(ai, bj, d, r, r2, hij, gw, vij, vdotr, vdotgw)
+
+
+class Term(eqx.Module):
+    """An equation term: adds per-pair contributions to the accumulators."""
+
+    def pair(self, p: Pair, acc: dict) -> None:
+        raise NotImplementedError
+
+
+class Continuity(Term):
+    """drho_i/dt += rho_i (m_j/rho_j) v_ij . grad W (seed's form)."""
+
+    def pair(self, p, acc):
+        acc["drho"] = acc["drho"] + p.i["rho"] * p.j["m"] / p.j["rho"] * p.vdotgw
+
+
+class VelocityDivergence(Term):
+    """(div v)_i += -(m_j/rho_j) v_ij . grad W; drives dh/dt and the time step."""
+
+    def pair(self, p, acc):
+        acc["divv"] = acc["divv"] - p.j["m"] / p.j["rho"] * p.vdotgw
+
+
+def _add_force(p: Pair, acc: dict, coeff) -> None:
+    """A symmetric pair coefficient F_ij: dv_i -= m_j F grad W, du_i += m_j F v_ij.grad W / 2."""
+    mf = p.j["m"] * coeff
+    for a in range(3):
+        acc[f"dv{a}"] = acc[f"dv{a}"] - mf * p.gw[a]
+    acc["du"] = acc["du"] + 0.5 * mf * p.vdotgw
+
+
+class PressureForce(Term):
+    """Pressure gradient and compression work, pairwise (sigma = -P I)."""
+
+    def pair(self, p, acc):
+        _add_force(p, acc, p.i["prho2"] + p.j["prho2"])
+
+
+class MonaghanViscosity(Term):
+    """Monaghan & Gingold (1983) artificial viscosity, acting on approaching pairs:
+
+        mu_ij = h_ij v_ij.r_ij / (r_ij^2 + eps h_ij^2),
+        Pi_ij = (-alpha c_ij mu_ij + beta mu_ij^2) / rho_ij   (v_ij.r_ij < 0)
+
+    with pair means c_ij, rho_ij.  ``h`` is the textbook length, so miluphcuda's
+    (alpha, beta) = (1, 2) on the support radius behave like about (2, 8) here.
+    """
+
+    alpha: float = 1.0
+    beta: float = 2.0
+    eps: float = 0.01
+
+    def pair(self, p, acc):
+        mu = p.hij * p.vdotr / (p.r2 + self.eps * p.hij * p.hij)
+        cbar = 0.5 * (p.i["c"] + p.j["c"])
+        rhobar = 0.5 * (p.i["rho"] + p.j["rho"])
+        pi = jnp.where(p.vdotr < 0.0, (-self.alpha * cbar * mu + self.beta * mu * mu) / rhobar, 0.0)
+        _add_force(p, acc, pi)
+
+
+class PairTerms(eqx.Module):
+    """The composed per-pair function handed to the pair loop."""
+
+    space: Space
+    kernel: CubicSpline
+    terms: tuple
+
+    def __call__(self, ai, bj, theta=None):
+        p = make_pair(self.space, self.kernel, ai, bj)
+        zero = jnp.zeros_like(p.r)
+        acc = {k: zero for k in OUTPUTS}
+        for t in self.terms:
+            t.pair(p, acc)
+        return acc
+
+
+class _Combined(eqx.Module):
+    """Static half of ``PairTerms``; array leaves come back in as ``theta``."""
+
+    static: PairTerms
+
+    def __call__(self, ai, bj, theta):
+        return eqx.combine(theta, self.static)(ai, bj)
+
+
+class DensitySum(eqx.Module):
+    """rho_i = sum_j m_j W(r_ij, h_i), self term added outside the loop."""
+
+    space: Space
+    kernel: CubicSpline
+
+    def __call__(self, ai, bj, theta=None):
+        d2 = sum(self.space.wrap_component(ai[f"x{a}"] - bj[f"x{a}"], a) ** 2 for a in range(3))
+        r = jnp.sqrt(jnp.maximum(d2, jnp.finfo(d2.dtype).tiny ** 0.5))
+        return {"rho": bj["m"] * self.kernel.w(r, ai["h"])}
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeStepCriteria:
+    """dt = min over active particles of the enabled criteria (None disables one):
+
+    * Courant: courant * h / (c + 1.2 (alpha c + beta h max(-div v, 0)))
+    * acceleration: acceleration * sqrt(h / |a|)
+    * derivatives: derivative * (|q| + q_min) / |dq/dt| for q = rho, u
+    """
+
+    courant: float = 0.3
+    acceleration: float | None = 0.25
+    derivative: float | None = None
+    rho_min: float = 1e-3
+    u_min: float = 1.0
+    dt_max: float = float("inf")
+
+
+class Hydro(eqx.Module):
+    """Hydrodynamic SPH model: EOS + pairwise terms + smoothing-length rule.
+
+    density: "continuity" (integrate the seed's drho/dt) or "summation"
+    (rho_i = sum_j m_j W_ij, recomputed from positions).
+    smoothing: "divergence" (dh/dt = h/3 div v), "density" (h = eta (m/rho)^(1/3)
+    set after each step) or "fixed".  h is kept in [h_min, h_max] m.
+    """
+
+    materials: MaterialSet
+    space: Space = eqx.field(static=True, default_factory=Space)
+    kernel: CubicSpline = CubicSpline()
+    viscosity: MonaghanViscosity = MonaghanViscosity()
+    density: Literal["continuity", "summation"] = eqx.field(static=True, default="continuity")
+    smoothing: Literal["divergence", "density", "fixed"] = eqx.field(static=True, default="divergence")
+    eta: float = eqx.field(static=True, default=1.3)
+    h_min: float = eqx.field(static=True, default=0.0)
+    h_max: float = eqx.field(static=True, default=float("inf"))
+    u_floor: float = eqx.field(static=True, default=-float("inf"))
+    timestep: TimeStepCriteria = eqx.field(static=True, default=TimeStepCriteria())
+    batch_size: int = eqx.field(static=True, default=1024)
+
+    def __check_init__(self):
+        if self.density not in ("continuity", "summation"):
+            raise ValueError(f"density = {self.density!r}: choose 'continuity' or 'summation'")
+        if self.smoothing not in ("divergence", "density", "fixed"):
+            raise ValueError(f"smoothing = {self.smoothing!r}: choose 'divergence', 'density' or 'fixed'")
+
+    # -- pieces -----------------------------------------------------------------
+    def pair_terms(self) -> PairTerms:
+        terms = (Continuity(), VelocityDivergence(), PressureForce(), self.viscosity)
+        return PairTerms(self.space, self.kernel, terms)
+
+    def density_sum(self, state: ParticleState, nlist: NeighborList):
+        fields = {"x0": state.x[:, 0], "x1": state.x[:, 1], "x2": state.x[:, 2], "h": state.h, "m": state.m}
+        out = pair_sum(DensitySum(self.space, self.kernel), nlist.idx, fields, fields, None,
+                       batch_size=self.batch_size)
+        zero = jnp.zeros_like(state.h)
+        return out["rho"] + state.m * self.kernel.w(zero, state.h)
+
+    def _pair_fields(self, state: ParticleState, rho, p, c) -> dict:
+        return {"x0": state.x[:, 0], "x1": state.x[:, 1], "x2": state.x[:, 2],
+                "v0": state.v[:, 0], "v1": state.v[:, 1], "v2": state.v[:, 2],
+                "m": jnp.where(state.active, state.m, 0.0), "rho": rho, "prho2": p / (rho * rho), "c": c,
+                "h": state.h}
+
+    def thermo(self, state: ParticleState, nlist: NeighborList):
+        """Density (summed or evolved), pressure and sound speed of every particle."""
+        rho = self.density_sum(state, nlist) if self.density == "summation" else state.rho
+        p, c = self.materials.pressure_and_sound_speed(state.material, rho, state.u)
+        return rho, p, c
+
+    # -- the right-hand side ---------------------------------------------------------
+    def rhs(self, state: ParticleState, nlist: NeighborList) -> tuple[Fields, dict]:
+        """Time derivatives of the evolved fields, and diagnostics ``aux`` (p, c, div v)
+        that the time step and the snapshots use."""
+        rho, p, c = self.thermo(state, nlist)
+        fields = self._pair_fields(state, rho, p, c)
+        static = self.pair_terms()
+        theta, static = eqx.partition(static, eqx.is_array)
+        out = pair_sum(_Combined(static), nlist.idx, fields, fields, theta, batch_size=self.batch_size)
+        act = state.active
+        z = lambda a: jnp.where(act, a, 0.0)
+        dv = jnp.stack([z(out["dv0"]), z(out["dv1"]), z(out["dv2"])], axis=1)
+        drho = z(out["drho"]) if self.density == "continuity" else jnp.zeros_like(rho)
+        divv = z(out["divv"])
+        if self.smoothing == "divergence":
+            dh = state.h / 3.0 * divv
+            dh = jnp.where((state.h >= self.h_max) & (dh > 0), 0.0, dh)
+            dh = jnp.where((state.h <= self.h_min) & (dh < 0), 0.0, dh)
+        else:
+            dh = jnp.zeros_like(state.h)
+        deriv = Fields(x=jnp.where(act[:, None], state.v, 0.0), v=dv, rho=drho, u=z(out["du"]), h=z(dh))
+        return deriv, {"p": p, "c": c, "divv": divv}
+
+    def constrain(self, state: ParticleState, nlist: NeighborList) -> ParticleState:
+        """Algebraic updates after a step: summed density, h rule and bounds, floors."""
+        rho = state.rho
+        if self.density == "summation":
+            rho = jnp.where(state.active, self.density_sum(state, nlist), rho)
+        h = state.h
+        if self.smoothing == "density":
+            h = jnp.where(state.active, self.eta * (state.m / rho) ** (1.0 / 3.0), h)
+        h = jnp.clip(h, self.h_min, self.h_max)
+        u = jnp.maximum(state.u, self.u_floor)
+        x = self.space.wrap_positions(state.x) if self.space.any_periodic else state.x
+        return dataclasses.replace(state, x=x, rho=rho, h=h, u=u)
+
+    def time_step(self, state: ParticleState, deriv: Fields, aux: dict) -> jax.Array:
+        ts = self.timestep
+        c, divv = aux["c"], aux["divv"]
+        act = state.active
+        big = jnp.asarray(jnp.finfo(state.h.dtype).max, state.h.dtype)
+        alpha = self.viscosity.alpha
+        beta = self.viscosity.beta
+        sig = c + 1.2 * (alpha * c + beta * state.h * jnp.maximum(-divv, 0.0))
+        dt = jnp.min(jnp.where(act, ts.courant * state.h / sig, big))
+        if ts.acceleration is not None:
+            amag = jnp.sqrt(jnp.sum(deriv.v**2, axis=1))
+            dt_a = ts.acceleration * jnp.sqrt(state.h / jnp.maximum(amag, jnp.finfo(amag.dtype).tiny))
+            dt = jnp.minimum(dt, jnp.min(jnp.where(act, dt_a, big)))
+        if ts.derivative is not None:
+            for q, dq, qmin in ((state.rho, deriv.rho, ts.rho_min), (state.u, deriv.u, ts.u_min)):
+                lim = ts.derivative * (jnp.abs(q) + qmin) / jnp.maximum(jnp.abs(dq), jnp.finfo(q.dtype).tiny)
+                dt = jnp.minimum(dt, jnp.min(jnp.where(act, lim, big)))
+        return jnp.minimum(dt, ts.dt_max)

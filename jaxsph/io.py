@@ -1,0 +1,123 @@
+"""HDF5 snapshots with miluphcuda's dataset names (physics-notes 11.1).
+
+Schema (one file per output, SI units, arrays (N, ...) in particle order of
+the state, gzip-compressed):
+
+    /time               (1,)    s
+    /x, /v              (N, 3)  m, m/s
+    /m                  (N,)    kg
+    /rho                (N,)    kg m^-3
+    /e                  (N,)    J kg^-1   specific internal energy
+    /sml                (N,)    m         textbook smoothing length h (support 2h;
+                                          miluphcuda's sml is the support, = 2h)
+    /p                  (N,)    Pa
+    /soundspeed         (N,)    m/s
+    /material_type      (N,)    int
+    /number_of_interactions (N,) int      neighbours in the Verlet list (within 2h+skin)
+    /active             (N,)    bool      False for padding particles (jaxsph only)
+    /deviatoric_stress  (N, 9)  Pa        solids only, row-major S[a][b]
+    /DIM_root_of_damage_tensile (N,)      solids only
+
+Root attributes: ``time`` (s), ``step``, ``code`` ("jaxsph"), ``version``,
+``config`` (the run's config text), ``units`` ("SI"), ``sml_convention``.
+Files are written to a temporary name in the same directory and renamed,
+so a killed run never leaves a truncated snapshot under the final name.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import h5py
+import numpy as np
+
+from . import __version__
+from .state import ParticleState, make_state
+
+REQUIRED = ("x", "v", "m", "rho", "e", "sml", "material_type")
+
+
+def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",
+                   extra: dict | None = None, attrs: dict | None = None) -> str:
+    """Write ``state`` atomically to ``path``; ``extra`` maps dataset names to arrays."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=d)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            def put(name, arr):
+                arr = np.asarray(arr)
+                if arr.ndim == 0:
+                    f.create_dataset(name, data=arr.reshape(1))
+                else:
+                    f.create_dataset(name, data=arr, compression="gzip", compression_opts=4)
+
+            put("time", np.array([t], np.float64))
+            put("x", state.x)
+            put("v", state.v)
+            put("m", state.m)
+            put("rho", state.rho)
+            put("e", state.u)
+            put("sml", state.h)
+            put("material_type", np.asarray(state.material, np.int32))
+            put("active", np.asarray(state.active))
+            if state.S is not None:
+                put("deviatoric_stress", np.asarray(state.S).reshape(state.n, 9))
+            if state.damage is not None:
+                put("DIM_root_of_damage_tensile", state.damage)
+            for k, v in (extra or {}).items():
+                put(k, v)
+            f.attrs["time"] = float(t)
+            f.attrs["step"] = int(step)
+            f.attrs["code"] = "jaxsph"
+            f.attrs["version"] = __version__
+            f.attrs["config"] = config
+            f.attrs["units"] = "SI"
+            f.attrs["sml_convention"] = "textbook h; kernel support 2h"
+            for k, v in (attrs or {}).items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_snapshot(path: str) -> tuple[ParticleState, dict]:
+    """Read a snapshot back into a state; returns (state, attrs)."""
+    with h5py.File(path, "r") as f:
+        missing = [k for k in REQUIRED if k not in f]
+        if missing:
+            raise ValueError(f"snapshot {path}: missing datasets {missing} (need {list(REQUIRED)})")
+        get = lambda k: np.asarray(f[k][...])
+        active = get("active") if "active" in f else None
+        state = make_state(get("x"), get("v"), get("m"), get("rho"), get("e"), get("sml"), get("material_type"),
+                           active)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        attrs["datasets"] = sorted(f.keys())
+    return state, attrs
+
+
+class SnapshotWriter:
+    """An ``on_output`` callback for ``simulate``: writes ``DIR/NAME.NNNN.h5``.
+
+    ``model`` supplies pressure and sound speed (``model.thermo``) so the files
+    carry ``/p`` and ``/soundspeed`` as miluphcuda's do.
+    """
+
+    def __init__(self, out_dir: str, name: str, model, config: str = ""):
+        self.out_dir, self.name, self.model, self.config = out_dir, name, model, config
+        self.paths: list[str] = []
+        os.makedirs(out_dir, exist_ok=True)
+        if not os.access(out_dir, os.W_OK):
+            raise PermissionError(f"output directory {out_dir!r} is not writable")
+
+    def __call__(self, t, step, state, nlist):
+        rho, p, c = self.model.thermo(state, nlist)
+        extra = {"p": p, "soundspeed": c, "number_of_interactions": np.asarray(nlist.count, np.int32)}
+        path = os.path.join(self.out_dir, f"{self.name}.{len(self.paths):04d}.h5")
+        self.paths.append(write_snapshot(path, state, float(t), int(step), config=self.config, extra=extra))

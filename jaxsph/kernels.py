@@ -1,0 +1,50 @@
+"""Smoothing kernels.
+
+The cubic spline is written exactly as the seed writes it::
+
+    W(R, h) = 3 / (2 pi h^3) * { 2/3 - 4 R^2 + 4 R^3            0   <= R < 1/2
+                                 4/3 - 4 R + 4 R^2 - 4/3 R^3     1/2 <= R < 1
+                                 0                               R >= 1 }
+    R = r / (2 h)
+
+This is the M4 B-spline of Monaghan with the *textbook* smoothing length ``h``
+(``h_M``): its support radius is ``2 h``.  miluphcuda calls the support radius
+itself ``sml`` (= 2 h here), so every constant that multiplies ``h`` in that
+code (artificial viscosity, Courant factor, crack-growth radius, softening)
+is twice ours; see ``../shared/reference/physics-notes.md`` section 0.
+Throughout jaxsph ``h`` is the textbook smoothing length, in metres, and the
+kernel reaches zero at ``r = support * h`` with ``support = 2``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class CubicSpline(eqx.Module):
+    """The seed's cubic spline (M4), support radius ``2 h``.
+
+    Units: ``r`` and ``h`` in m, ``W`` in m^-3, ``dW/dr`` in m^-4.
+    """
+
+    support: float = eqx.field(static=True, default=2.0)
+
+    def w(self, r: Float[Array, "..."], h: Float[Array, "..."]) -> Float[Array, "..."]:
+        R = r / (2.0 * h)
+        sigma = 3.0 / (2.0 * math.pi * h**3)
+        inner = 2.0 / 3.0 - 4.0 * R**2 + 4.0 * R**3
+        outer = 4.0 / 3.0 - 4.0 * R + 4.0 * R**2 - (4.0 / 3.0) * R**3
+        return sigma * jnp.where(R < 0.5, inner, jnp.where(R < 1.0, outer, 0.0))
+
+    def dwdr(self, r: Float[Array, "..."], h: Float[Array, "..."]) -> Float[Array, "..."]:
+        """Radial derivative dW/dr (<= 0); dW/dr = dW/dR / (2h)."""
+        R = r / (2.0 * h)
+        sigma = 3.0 / (2.0 * math.pi * h**3)
+        inner = -8.0 * R + 12.0 * R**2
+        outer = -4.0 * (1.0 - R) ** 2
+        dR = jnp.where(R < 0.5, inner, jnp.where(R < 1.0, outer, 0.0))
+        return sigma * dR / (2.0 * h)

@@ -1,0 +1,269 @@
+"""Fixed-radius neighbour search: a cell list that builds a padded Verlet list.
+
+Design (measured in ``../shared/reference/jax-notes.md``):
+
+* Particles are binned into cells no smaller than the largest cutoff and
+  sorted by their linear cell index (x fastest).  The 3 cells of a row along
+  x are then one contiguous range of sorted particles, so the 27 neighbour
+  cells are 9 index ranges and no dense per-cell buffer is needed.
+* Open (unbounded) axes use a grid of fixed *shape* whose origin and cell
+  size follow the particles at every build; indices are clipped into the
+  grid.  Clipping is monotone and 1-Lipschitz, so two particles whose true
+  cells differ by at most one still do after clipping: the search stays
+  exact however far the debris spreads, it only gets slower (and reports
+  overflow when the per-range capacity no longer suffices).
+* The result is a padded list ``idx[i, k]`` (padding = ``i`` itself) of all
+  ``j != i`` with ``|x_i - x_j| < 2 max(h_i, h_j) (1 + skin)``.  The criterion is
+  symmetric, so ``j in idx[i]`` iff ``i in idx[j]``; the reverse-mode pair
+  loop (``pairs``) relies on that.
+* Capacities (cells per axis, candidates per range, neighbours per particle)
+  are static and chosen eagerly by :func:`allocate`; :func:`build` is pure and
+  jittable.  Any capacity overflow is reported in ``NeighborList.overflow``,
+  never silently truncated: the driver re-allocates and redoes the work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .space import Space
+
+
+@dataclasses.dataclass(frozen=True)
+class CellListSpec:
+    """Static capacities of one cell-list build (hashable: a jit static arg)."""
+
+    grid: tuple[int, int, int]
+    range_capacity: int
+    max_neighbors: int
+    skin_fraction: float = 0.1
+    batch_size: int = 1024
+
+    def __post_init__(self):
+        if min(self.grid) < 1 or self.range_capacity < 1 or self.max_neighbors < 1:
+            raise ValueError(f"CellListSpec: capacities must be >= 1, got {self}")
+        if not self.skin_fraction >= 0:
+            raise ValueError(f"CellListSpec.skin_fraction must be >= 0, got {self.skin_fraction!r}")
+
+
+class NeighborList(eqx.Module):
+    """A padded Verlet list and what is needed to know when it goes stale.
+
+    ``idx[i, k]`` holds neighbour indices of ``i``; unused slots hold ``i``.
+    ``skin`` is the relative skin the list was built with (cutoff 2 max(h_i, h_j)(1 + skin)).
+    """
+
+    idx: Int[Array, "n k"]
+    x_ref: Float[Array, "n 3"]
+    h_ref: Float[Array, " n"]
+    skin: Float[Array, ""]
+    overflow: Bool[Array, ""]
+    max_count: Int[Array, ""]
+    max_range: Int[Array, ""]
+    count: Int[Array, " n"]
+
+    def mask(self) -> Bool[Array, "n k"]:
+        return self.idx != jnp.arange(self.idx.shape[0])[:, None]
+
+
+def _axis_offsets(periodic: bool, n: int) -> tuple[int, ...]:
+    if not periodic:
+        return (-1, 0, 1)
+    return tuple(sorted({d % n for d in (-1, 0, 1)}))
+
+
+def _cell_geometry(space: Space, grid, x, active, rc):
+    """Per-axis origin and cell size, plus a flag when a periodic cell is too small."""
+    origins, sizes = [], []
+    too_fine = jnp.array(False)
+    big = jnp.asarray(jnp.finfo(x.dtype).max, x.dtype)
+    for a in range(3):
+        if space.periodic[a]:
+            cs = jnp.asarray(space.length[a] / grid[a], x.dtype)
+            too_fine = too_fine | (cs < rc)
+            origins.append(jnp.asarray(space.lo[a], x.dtype))
+        else:
+            lo = jnp.min(jnp.where(active, x[:, a], big))
+            hi = jnp.max(jnp.where(active, x[:, a], -big))
+            lo = jnp.where(jnp.any(active), lo, 0.0)
+            hi = jnp.where(jnp.any(active), hi, 0.0)
+            cs = jnp.maximum(rc, (hi - lo) / grid[a])
+            origins.append(lo)
+        sizes.append(cs)
+    return origins, sizes, too_fine
+
+
+def _cell_coords(space: Space, grid, x, origins, sizes):
+    coords = []
+    for a in range(3):
+        if space.periodic[a]:
+            s = jnp.mod(x[:, a] - origins[a], space.length[a])
+        else:
+            s = x[:, a] - origins[a]
+        c = jnp.floor(s / sizes[a]).astype(jnp.int32)
+        coords.append(jnp.clip(c, 0, grid[a] - 1))
+    return coords
+
+
+@eqx.filter_jit
+def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"],
+          active: Bool[Array, " n"]) -> NeighborList:
+    """Build the padded neighbour list (jittable; capacities from ``spec``)."""
+    n = x.shape[0]
+    nx, ny, nz = spec.grid
+    ncell = nx * ny * nz
+    hmax = jnp.max(jnp.where(active, h, 0.0))
+    skin = jnp.asarray(spec.skin_fraction, x.dtype)
+    rc = 2.0 * hmax * (1.0 + skin)
+
+    origins, sizes, too_fine = _cell_geometry(space, spec.grid, x, active, rc)
+    cx, cy, cz = _cell_coords(space, spec.grid, x, origins, sizes)
+    cid = jnp.where(active, cx + nx * (cy + ny * cz), ncell)
+    order = jnp.argsort(cid, stable=True).astype(jnp.int32)
+    start = jnp.searchsorted(cid[order], jnp.arange(ncell + 1), side="left").astype(jnp.int32)
+    # Candidates are read from cell-sorted copies: contiguous ranges, cache-friendly gathers.
+    xs_sorted = [x[order, a] for a in range(3)]
+    h_sorted = h[order]
+    act_sorted = active[order]
+
+    # Static list of neighbour-cell "ranges": (x-lo offset, x-hi offset, dy, dz).
+    if space.periodic[0]:
+        xgroups = [(d, d) for d in _axis_offsets(True, nx)]
+    else:
+        xgroups = [(-1, 1)]
+    ranges = [(xl, xh, dy, dz) for (xl, xh) in xgroups
+              for dy in _axis_offsets(space.periodic[1], ny)
+              for dz in _axis_offsets(space.periodic[2], nz)]
+    lr = spec.range_capacity
+    k_cap = spec.max_neighbors
+    slots = jnp.arange(lr, dtype=jnp.int32)
+    xs = [x[:, a] for a in range(3)]
+
+    def per_particle(args):
+        i, ci, cj, ck, hi, act = args
+        xi = [xs[a][i] for a in range(3)]
+        cand, valid, longest = [], [], jnp.int32(0)
+        for (xl, xh, dy, dz) in ranges:
+            if space.periodic[0]:
+                c_lo = c_hi = jnp.mod(ci + xl, nx)
+            else:
+                c_lo = jnp.maximum(ci + xl, 0)
+                c_hi = jnp.minimum(ci + xh, nx - 1)
+            ok = jnp.array(True)
+            cjj, ckk = cj + dy, ck + dz
+            if space.periodic[1]:
+                cjj = jnp.mod(cjj, ny)
+            else:
+                ok = ok & (cjj >= 0) & (cjj < ny)
+            if space.periodic[2]:
+                ckk = jnp.mod(ckk, nz)
+            else:
+                ok = ok & (ckk >= 0) & (ckk < nz)
+            cjj = jnp.clip(cjj, 0, ny - 1)
+            ckk = jnp.clip(ckk, 0, nz - 1)
+            base = nx * (cjj + ny * ckk)
+            s = start[base + c_lo]
+            e = jnp.where(ok, start[base + c_hi + 1], s)
+            longest = jnp.maximum(longest, e - s)
+            pos = s + slots
+            valid.append(pos < e)
+            cand.append(jnp.minimum(pos, n - 1))
+        pos = jnp.concatenate(cand)
+        valid = jnp.concatenate(valid)
+        cand = order[pos]
+        r2 = 0.0
+        for a in range(3):
+            d = space.wrap_component(xi[a] - xs_sorted[a][pos], a)
+            r2 = r2 + d * d
+        cut = 2.0 * jnp.maximum(hi, h_sorted[pos]) * (1.0 + skin)
+        mask = valid & act & act_sorted[pos] & (cand != i) & (r2 < cut * cut)
+        count = jnp.sum(mask, dtype=jnp.int32)
+        (where,) = jnp.nonzero(mask, size=k_cap, fill_value=-1)
+        row = jnp.where(where >= 0, cand[jnp.maximum(where, 0)], i)
+        return row.astype(jnp.int32), count, longest
+
+    args = (jnp.arange(n, dtype=jnp.int32), cx, cy, cz, h, active)
+    idx, count, longest = jax.lax.map(per_particle, args, batch_size=min(spec.batch_size, n))
+    max_count = jnp.max(count)
+    max_range = jnp.max(longest)
+    overflow = too_fine | (max_range > lr) | (max_count > k_cap)
+    return NeighborList(idx=idx, x_ref=x, h_ref=h, skin=skin, overflow=overflow,
+                        max_count=max_count, max_range=max_range, count=count)
+
+
+def staleness(nlist: NeighborList, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"]) -> Float[Array, ""]:
+    """Fraction of the skin used up since the build: the list is exact while <= 1.
+
+    A pair missing from the list had ``r0 >= 2 max(h0_i, h0_j)(1 + s)``.  If every
+    particle k satisfies ``|dx_k| + 2 max(dh_k, 0) <= s h0_k``, then
+    ``r >= r0 - |dx_i| - |dx_j| >= 2 max(h_i, h_j)``: the pair is still outside
+    the kernel support.  The returned value is ``max_k (|dx_k| + 2 dh_k+) / (s h0_k)``.
+    """
+    d = space.displacement(x, nlist.x_ref)
+    dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    used = (dist + 2.0 * jnp.maximum(h - nlist.h_ref, 0.0)) / (nlist.skin * nlist.h_ref)
+    return jnp.max(jnp.where(jnp.isfinite(used), used, jnp.inf))
+
+
+def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, skin_fraction: float,
+               max_cells: int | None = None) -> tuple[int, int, int]:
+    """Cells per axis for the current particle cloud (eager)."""
+    n_act = max(int(active.sum()), 1)
+    hmax = float(np.max(np.where(active, h, 0.0))) if active.any() else 1.0
+    rc = 2.0 * hmax * (1.0 + skin_fraction)
+    if max_cells is None:
+        max_cells = max(8 * n_act, 64)
+    dims = []
+    for a in range(3):
+        if space.periodic[a]:
+            na = int(math.floor(space.length[a] / rc * (1.0 - 1e-9)))
+            if na < 2:
+                raise ValueError(
+                    f"periodic axis {a}: box length {space.length[a]:g} m is shorter than twice the "
+                    f"cutoff {rc:g} m (2*(2h_max)(1+skin)); enlarge the box or reduce h")
+            dims.append(na)
+        else:
+            xa = x[active, a] if active.any() else np.zeros(1)
+            extent = float(xa.max() - xa.min())
+            dims.append(max(1, int(math.floor(extent / rc))))
+    # Keep the cell-start array O(N): coarsen open axes if the cloud is sparse.
+    while dims[0] * dims[1] * dims[2] > max_cells:
+        a = int(np.argmax([d if not space.periodic[i] else 0 for i, d in enumerate(dims)]))
+        if space.periodic[a] or dims[a] == 1:
+            break
+        dims[a] = max(1, dims[a] // 2)
+    return tuple(dims)
+
+
+def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, headroom: float = 1.25,
+             batch_size: int = 1024) -> tuple[CellListSpec, NeighborList]:
+    """Choose capacities for the current particles and build the list (eager).
+
+    Runs cheap trial builds to measure the longest candidate range and the
+    largest neighbour count exactly, then sizes both with ``headroom``.
+    """
+    x = jnp.asarray(x)
+    h = jnp.asarray(h)
+    active = jnp.ones(x.shape[0], bool) if active is None else jnp.asarray(active)
+    grid = grid_shape(space, np.asarray(x), np.asarray(h), np.asarray(active), skin_fraction)
+    probe = CellListSpec(grid, 1, 1, skin_fraction, batch_size)
+    nl = build(probe, space, x, h, active)
+    lr = max(1, int(math.ceil(int(nl.max_range) * headroom)))
+    probe = CellListSpec(grid, lr, 1, skin_fraction, batch_size)
+    nl = build(probe, space, x, h, active)
+    k = max(1, int(math.ceil(int(nl.max_count) * headroom)))
+    spec = CellListSpec(grid, lr, k, skin_fraction, batch_size)
+    nl = build(spec, space, x, h, active)
+    if bool(nl.overflow):  # cannot happen with exact trial counts; guard against logic errors
+        raise RuntimeError(f"neighbour list overflow right after allocation: {spec}")
+    return spec, nl
+
+
+__all__ = ["CellListSpec", "NeighborList", "build", "allocate", "staleness", "grid_shape"]

@@ -1,0 +1,201 @@
+"""The run loop: compiled stepping with neighbour-list maintenance and guards.
+
+``advance`` is one jitted ``lax.while_loop`` that steps until the end time
+(or a step budget, for progress output), rebuilding the Verlet list when the
+skin is half used, and stops early -- keeping the last good state -- when a
+capacity overflows (the driver re-allocates and continues) or a field turns
+non-finite (the driver raises :class:`SimulationError`).  ``simulate`` is the
+Python driver over output times; there is no Python loop per step.
+
+``integrate_steps`` is the differentiable path: a fixed number of steps in
+``lax.scan`` with ``jax.checkpoint`` per step, for gradients.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable, Iterable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import neighbors
+from .neighbors import CellListSpec, NeighborList
+from .state import ParticleState
+
+OK, OVERFLOW, NONFINITE, DT_TOO_SMALL = 0, 1, 2, 3
+REBUILD_AT = 0.75  # fraction of the skin used up that triggers a rebuild (exactness is checked after the step)
+
+
+class SimulationError(RuntimeError):
+    """A run produced a non-finite value or an unusable step; ``state`` is the last good one."""
+
+    def __init__(self, msg, state=None, t=None, step=None, particles=None):
+        super().__init__(msg)
+        self.state, self.t, self.step, self.particles = state, t, step, particles
+
+
+class Status(eqx.Module):
+    t: jax.Array
+    step: jax.Array
+    dt: jax.Array
+    code: jax.Array
+    bad: jax.Array  # first offending particle for NONFINITE
+    rebuilds: jax.Array
+    rejects: jax.Array
+
+
+def _finite(state: ParticleState):
+    ok = jnp.ones(state.n, bool)
+    for f in (state.x, state.v, state.rho, state.u, state.h):
+        g = jnp.isfinite(f)
+        ok = ok & (g.all(axis=1) if g.ndim == 2 else g)
+    return ok | ~state.active
+
+
+def _select(pred, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+@eqx.filter_jit
+def advance(model, stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, carry, t, t_end,
+            max_steps: int, step0, dt_min: float = 0.0):
+    """Step from ``t`` towards ``t_end`` (at most ``max_steps`` steps)."""
+    t_end = jnp.asarray(t_end, t.dtype)
+
+    def cond(c):
+        state, nlist, carry, st, force = c
+        return (st.t < t_end) & (st.code == OK) & (st.step - step0 < max_steps)
+
+    def body(c):
+        state, nlist, carry, st, force = c
+        stale = force | (neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT)
+        nlist = jax.lax.cond(stale, lambda: neighbors.build(spec, model.space, state.x, state.h, state.active),
+                             lambda: nlist)
+        rebuilds = st.rebuilds + stale.astype(st.rebuilds.dtype)
+
+        def do_step():
+            return stepper.step(model, state, nlist, carry, t_end - st.t)
+
+        new, new_carry, dt, accepted = do_step()
+        valid = neighbors.staleness(nlist, model.space, new.x, new.h) <= 1.0
+        fin = _finite(new)
+        allfin = jnp.all(fin)
+        ok = accepted & valid & allfin & ~nlist.overflow
+        code = jnp.where(nlist.overflow, OVERFLOW, jnp.where(~allfin, NONFINITE, OK)).astype(jnp.int32)
+        code = jnp.where((code == OK) & (dt <= dt_min) & (st.t + dt < t_end), DT_TOO_SMALL, code).astype(jnp.int32)
+        bad = jnp.where(allfin, -1, jnp.argmin(fin)).astype(jnp.int32)
+        state = _select(ok, new, state)
+        # a step the adaptive controller rejected still brings its smaller proposal
+        carry = _select(ok | (~accepted & valid & allfin & ~nlist.overflow), new_carry, carry)
+        # an exact end time: snap to t_end when the step was limited by it
+        t_new = jnp.where(ok, jnp.where(dt >= t_end - st.t, t_end, st.t + dt), st.t)
+        st = Status(t=t_new, step=st.step + ok.astype(st.step.dtype), dt=jnp.where(ok, dt, st.dt), code=code,
+                    bad=bad, rebuilds=rebuilds, rejects=st.rejects + (~ok).astype(st.rejects.dtype))
+        return state, nlist, carry, st, ~valid
+
+    st0 = Status(t=t, step=step0, dt=jnp.zeros_like(t), code=jnp.int32(OK), bad=jnp.int32(-1),
+                 rebuilds=jnp.int32(0), rejects=jnp.int32(0))
+    state, nlist, carry, st, _ = jax.lax.while_loop(cond, body, (state, nlist, carry, st0, jnp.array(False)))
+    return state, nlist, carry, st
+
+
+class Progress:
+    """One-line progress with simulated time, step, dt and a wall-clock ETA."""
+
+    def __init__(self, t0: float, t_end: float, stream=None, enabled: bool = True):
+        self.t0, self.t_end, self.wall0 = t0, t_end, time.perf_counter()
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+
+    def __call__(self, t: float, step: int, dt: float, rebuilds: int):
+        if not self.enabled:
+            return
+        wall = time.perf_counter() - self.wall0
+        frac = (t - self.t0) / max(self.t_end - self.t0, 1e-300)
+        eta = wall * (1 - frac) / frac if frac > 0 else float("nan")
+        print(f"  t = {t:.4e} s ({100 * frac:5.1f} %)  step {step:6d}  dt = {dt:.3e} s  "
+              f"rebuilds {rebuilds:4d}  wall {wall:7.1f} s  ETA {eta:7.1f} s", file=self.stream, flush=True)
+
+
+def simulate(model, stepper, state: ParticleState, t_end: float, *, t0: float = 0.0,
+             output_times: Iterable[float] = (), on_output: Callable | None = None, skin: float = 0.2,
+             steps_per_report: int = 200, progress: bool = True, max_reallocs: int = 20, dt_min: float = 0.0):
+    """Run from ``t0`` to ``t_end``; call ``on_output(t, step, state, nlist, aux)`` at each output time.
+
+    Returns ``(state, info)`` where info has steps, rebuilds, reallocations, wall time.
+    """
+    outs = sorted(set(float(t) for t in output_times) | {float(t_end)})
+    if outs[0] < t0 or outs[-1] > t_end:
+        raise ValueError(f"output times must lie in [{t0}, {t_end}], got {outs[0]} .. {outs[-1]}")
+    spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
+                                     batch_size=model.batch_size)
+    carry = stepper.init(model, state, nlist)
+    dtype = state.x.dtype
+    t = jnp.asarray(t0, dtype)
+    step = jnp.int32(0)
+    reallocs, rebuilds = 0, 0
+    prog = Progress(t0, t_end, enabled=progress)
+    wall0 = time.perf_counter()
+    if on_output is not None and outs and outs[0] == t0:
+        on_output(t0, 0, state, nlist)
+        outs = outs[1:]
+    for t_out in outs:
+        while float(t) < t_out:
+            state, nlist, carry, st = advance(model, stepper, spec, state, nlist, carry, t, t_out,
+                                              steps_per_report, step, dt_min)
+            t, step = st.t, st.step
+            rebuilds += int(st.rebuilds)
+            code = int(st.code)
+            if code == OVERFLOW:
+                reallocs += 1
+                if reallocs > max_reallocs:
+                    raise SimulationError(f"neighbour capacity overflowed {reallocs} times; last spec {spec}",
+                                          state, float(t), int(step))
+                spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active,
+                                                 skin_fraction=skin, batch_size=model.batch_size)
+                continue
+            if code == NONFINITE:
+                bad = int(st.bad)
+                raise SimulationError(
+                    f"non-finite field at step {int(step) + 1}, t = {float(t):.6e} s, first particle {bad} "
+                    f"(the state returned with this error is the last good one, at step {int(step)})",
+                    state, float(t), int(step), [bad])
+            if code == DT_TOO_SMALL:
+                raise SimulationError(f"time step {float(st.dt):.3e} s fell below dt_min = {dt_min:.3e} s at "
+                                      f"t = {float(t):.6e} s, step {int(step)}", state, float(t), int(step))
+            prog(float(t), int(step), float(st.dt), rebuilds)
+        if on_output is not None:
+            on_output(t_out, int(step), state, nlist)
+    info = dict(steps=int(step), rebuilds=rebuilds, reallocations=reallocs, wall=time.perf_counter() - wall0,
+                spec=spec)
+    return state, info
+
+
+def integrate_steps(model, stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, n_steps: int,
+                    checkpoint: bool = True):
+    """``n_steps`` steps in a ``lax.scan`` (differentiable; remat per step).
+
+    The list is rebuilt inside the scan when stale, so results match
+    ``simulate`` step for step.  Returns (state, t, overflow flag).
+    """
+    carry0 = stepper.init(model, state, nlist)
+
+    def body(c, _):
+        state, nlist, carry, t, bad = c
+        stale = neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT
+        nlist = jax.lax.cond(stale, lambda: neighbors.build(spec, model.space, state.x, state.h, state.active),
+                             lambda: nlist)
+        new, carry, dt, _ = stepper.step(model, state, nlist, carry, jnp.asarray(np.inf, state.x.dtype))
+        bad = bad | nlist.overflow | (neighbors.staleness(nlist, model.space, new.x, new.h) > 1.0)
+        return (new, nlist, carry, t + dt, bad), None
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    t0 = jnp.zeros((), state.x.dtype)
+    (state, nlist, _, t, bad), _ = jax.lax.scan(body, (state, nlist, carry0, t0, jnp.array(False)), None,
+                                                length=n_steps)
+    return state, t, bad

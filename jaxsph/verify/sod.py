@@ -1,0 +1,62 @@
+"""Sod shock tube in a 3-D tube along x.
+
+Left (x < 0): rho = 1, P = 1; right: rho = 0.125, P = 0.1; gamma = 1.4, v = 0,
+evolved to t = 0.2.  Equal-mass particles on cubic lattices (spacing dx on the
+left, 2 dx on the right), the tube periodic in all three axes: x on [-1, 1),
+y and z on a cross-section of 16 dx.  The periodic copy of the interface at
+x = +-1 is the mirrored problem; its waves reach only x < -0.76 and x > 0.65
+by t = 0.2, so -0.4 < x < 0.4 sees the x = 0 interface alone.
+
+Error norm: volume-weighted L1 of the particle densities against the exact
+Riemann solution, over particles with |x| < 0.4,
+
+    L1 = sum_i V_i |rho_i - rho_exact(x_i)| / sum_i V_i,   V_i = m_i / rho_i.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import lattice
+from ..equations import Hydro, MonaghanViscosity, TimeStepCriteria
+from ..materials import MaterialSet, gas
+from ..space import periodic_box
+from ..state import make_state
+from . import riemann
+
+GAMMA = 1.4
+LEFT = (1.0, 0.0, 1.0)
+RIGHT = (0.125, 0.0, 0.1)
+T_END = 0.2
+ETA = 1.3  # h = ETA (m/rho)^(1/3)
+
+
+def setup(dx: float = 0.01):
+    width = 16 * dx
+    xl = lattice.cubic_box((-1.0, 0.0, 0.0), (0.0, width, width), dx)
+    xr = lattice.cubic_box((0.0, 0.0, 0.0), (1.0, width, width), 2 * dx)
+    x = np.concatenate([xl, xr])
+    left = x[:, 0] < 0
+    rho = np.where(left, LEFT[0], RIGHT[0])
+    p = np.where(left, LEFT[2], RIGHT[2])
+    u = p / ((GAMMA - 1) * rho)
+    m = LEFT[0] * dx**3
+    h = ETA * (m / rho) ** (1 / 3)
+    state = make_state(x, np.zeros_like(x), m, rho, u, h)
+    space = periodic_box((-1.0, 0.0, 0.0), (2.0, width, width))
+    model = Hydro(MaterialSet((gas(GAMMA),)), space=space, viscosity=MonaghanViscosity(alpha=1.0, beta=2.0),
+                  smoothing="density", eta=ETA, timestep=TimeStepCriteria(courant=0.3, acceleration=0.25))
+    return model, state
+
+
+def exact_density(x, t: float = T_END):
+    rho, _, _ = riemann.sample(np.asarray(x) / t, LEFT[0], LEFT[1], LEFT[2], RIGHT[0], RIGHT[1], RIGHT[2], GAMMA)
+    return rho
+
+
+def l1_error(state, t: float = T_END, window: float = 0.4) -> float:
+    x = np.asarray(state.x[:, 0])
+    rho = np.asarray(state.rho)
+    vol = np.asarray(state.m) / rho
+    sel = np.abs(x) < window
+    return float(np.sum(vol[sel] * np.abs(rho[sel] - exact_density(x[sel], t))) / np.sum(vol[sel]))

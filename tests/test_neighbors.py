@@ -1,0 +1,133 @@
+"""Cell-list neighbour search against an O(N^2) brute force, and the overflow path."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import neighbors
+from jaxsph.space import Space, periodic_box
+
+
+def brute_force(space, x, h, active, skin):
+    x = np.asarray(x, np.float64)
+    out = []
+    for i in range(len(x)):
+        d = x[i] - x
+        for a in range(3):
+            if space.periodic[a]:
+                d[:, a] -= space.length[a] * np.round(d[:, a] / space.length[a])
+        r2 = np.sum(d * d, axis=1)
+        cut = 2 * np.maximum(h[i], h) * (1 + skin)
+        sel = (r2 < cut * cut) & active & active[i]
+        sel[i] = False
+        out.append(set(np.nonzero(sel)[0].tolist()))
+    return out
+
+
+def listed(nl):
+    idx = np.asarray(nl.idx)
+    return [set(int(j) for j in row if j != i) for i, row in enumerate(idx)]
+
+
+def check(space, x, h, active=None, skin=0.1):
+    x = np.asarray(x, np.float64)
+    h = np.asarray(h, np.float64) * np.ones(len(x))
+    active = np.ones(len(x), bool) if active is None else np.asarray(active)
+    spec, nl = neighbors.allocate(space, jnp.asarray(x), jnp.asarray(h), jnp.asarray(active), skin_fraction=skin,
+                                  batch_size=64)
+    assert not bool(nl.overflow)
+    got = listed(nl)
+    want = brute_force(space, x, h, active, skin)
+    assert got == want
+    # symmetric, as the reverse-mode pair loop requires
+    for i, s in enumerate(got):
+        for j in s:
+            assert i in got[j]
+    np.testing.assert_array_equal(np.asarray(nl.count), [len(s) for s in want])
+    return spec, nl
+
+
+rng = np.random.default_rng(42)
+
+
+def test_uniform_open():
+    check(Space(), rng.uniform(0, 10, (600, 3)), 0.8)
+
+
+def test_clustered_with_variable_h():
+    a = rng.normal(0, 0.3, (300, 3))
+    b = rng.normal(5, 1.0, (300, 3))
+    x = np.concatenate([a, b])
+    h = np.concatenate([np.full(300, 0.1), rng.uniform(0.2, 0.6, 300)])
+    check(Space(), x, h)
+
+
+def test_all_in_one_cell():
+    check(Space(), rng.uniform(0, 0.1, (80, 3)), 1.0)
+
+
+def test_isolated_particles_and_padding():
+    x = np.concatenate([rng.uniform(0, 1, (50, 3)), [[100.0, 0, 0], [-50, 30, 7]]])
+    active = np.ones(len(x), bool)
+    active[:5] = False
+    spec, nl = check(Space(), x, 0.1, active)
+    assert int(nl.count[-1]) == 0 and int(nl.count[0]) == 0
+
+
+def test_single_particle():
+    spec, nl = check(Space(), [[1.0, 2.0, 3.0]], 0.5)
+    assert np.asarray(nl.idx).tolist() == [[0]]
+
+
+def test_periodic_wrap():
+    space = periodic_box((0, 0, 0), (4.0, 4.0, 4.0))
+    x = rng.uniform(0, 4, (500, 3))
+    x[:20, 0] = rng.uniform(0, 0.05, 20)  # hugging the x = 0 face: neighbours across the wrap
+    x[20:40, 0] = rng.uniform(3.95, 4.0, 20)
+    check(space, x, 0.3)
+
+
+def test_mixed_periodic_and_open_axes():
+    space = periodic_box((0, 0, 0), (1.0, 1.0, 1.0), periodic=(False, True, True))
+    check(space, np.column_stack([rng.uniform(-3, 3, 400), rng.uniform(0, 1, (400, 2))]), 0.1)
+
+
+def test_exactly_on_cell_boundaries():
+    # lattice spacing = cutoff: many points lie exactly on cell faces and at exactly the cutoff distance
+    g = np.arange(6) * 0.5
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    check(Space(), x, 0.5 / 2.0 / 1.1, skin=0.1)
+    check(periodic_box((0, 0, 0), (3.0, 3.0, 3.0)), x, 0.5 / 2.0 / 1.1, skin=0.1)
+
+
+def test_overflow_is_reported_never_silent():
+    x = jnp.asarray(rng.uniform(0, 1, (200, 3)))
+    h = jnp.full(200, 0.2)
+    act = jnp.ones(200, bool)
+    spec, nl = neighbors.allocate(Space(), x, h, act)
+    small = neighbors.CellListSpec(spec.grid, spec.range_capacity, max(1, spec.max_neighbors // 2))
+    nl2 = neighbors.build(small, Space(), x, h, act)
+    assert bool(nl2.overflow)
+    assert int(nl2.max_count) == int(nl.max_count)  # the true count is still measured
+    narrow = neighbors.CellListSpec(spec.grid, max(1, spec.range_capacity // 3), spec.max_neighbors)
+    assert bool(neighbors.build(narrow, Space(), x, h, act).overflow)
+
+
+def test_staleness_bound_is_exact():
+    space = Space()
+    x = rng.uniform(0, 5, (300, 3))
+    h = np.full(300, 0.3)
+    spec, nl = neighbors.allocate(space, jnp.asarray(x), jnp.asarray(h), jnp.ones(300, bool), skin_fraction=0.2)
+    # move particles randomly, keeping staleness just below 1: every true neighbour must be in the list
+    step = rng.normal(size=x.shape)
+    step /= np.linalg.norm(step, axis=1, keepdims=True)
+    x2 = x + 0.99 * 0.2 * 0.3 * step
+    assert float(neighbors.staleness(nl, space, jnp.asarray(x2), jnp.asarray(h))) < 1.0
+    true = brute_force(space, x2, h, np.ones(300, bool), 0.0)
+    have = listed(nl)
+    assert all(t <= s for t, s in zip(true, have))
+
+
+def test_periodic_box_too_small_is_an_error():
+    with pytest.raises(ValueError, match="periodic axis 0"):
+        neighbors.allocate(periodic_box((0, 0, 0), (1.0, 5.0, 5.0)), jnp.zeros((2, 3)), jnp.full(2, 0.3))
