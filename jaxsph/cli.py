@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, PermissionError) as exc:
+    except (ValueError, OSError) as exc:
         print(f"jaxsph: error: {exc}", file=sys.stderr)
         return 2
 

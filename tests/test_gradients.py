@@ -1,0 +1,65 @@
+"""Reverse mode through >= 50 steps agrees with central finite differences (float64).
+
+The time step is capped (dt_max) so that it is the same constant in every
+evaluation: the Courant minimum over particles and the viscosity switch
+(v_ij . r_ij < 0) are kinks, and a finite-difference secant that straddles one
+disagrees with the (exact, one-sided) autodiff derivative by O(eps).  Without
+viscosity the custom-VJP gradient matched FD to 1e-10; with it, to 2e-8 at
+eps = 1e-7 (measured while writing this test).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import lattice, neighbors
+from jaxsph.eos import IdealGas
+from jaxsph.equations import Hydro, TimeStepCriteria
+from jaxsph.integrate import PredictorCorrector
+from jaxsph.materials import Material, MaterialSet
+from jaxsph.simulate import integrate_steps
+from jaxsph.space import periodic_box
+from jaxsph.state import make_state
+
+N_STEPS = 50
+
+
+@pytest.fixture(scope="module")
+def setup():
+    n = 8
+    dx = 1.0 / n
+    x = lattice.cubic_box((0, 0, 0), (1, 1, 1), dx)
+    rng = np.random.default_rng(7)
+    x = x + rng.uniform(-0.05 * dx, 0.05 * dx, x.shape)
+    v = 0.05 * rng.normal(size=x.shape)
+    st = make_state(x, v, dx**3, 1.0, 1.5, 1.3 * dx)
+    space = periodic_box((0, 0, 0), (1, 1, 1))
+    spec, nl = neighbors.allocate(space, st.x, st.h, st.active, skin_fraction=0.3)
+
+    @jax.jit
+    def kinetic_energy(gamma, v0):
+        model = Hydro(MaterialSet((Material("gas", IdealGas(gamma=gamma), 1.0),)), space=space,
+                      timestep=TimeStepCriteria(dt_max=1e-3))
+        s0 = dataclasses.replace(st, v=v0)
+        s, t, bad = integrate_steps(model, PredictorCorrector(), spec, s0, nl, N_STEPS)
+        return 0.5 * jnp.sum(s.m * jnp.sum(s.v**2, axis=1)), bad
+
+    return st, kinetic_energy
+
+
+def test_gradient_wrt_eos_parameter_and_initial_velocity(setup):
+    st, ke = setup
+    gamma = jnp.asarray(1.4)
+    (val, bad), grads = jax.value_and_grad(ke, argnums=(0, 1), has_aux=True)(gamma, st.v)
+    assert not bool(bad)
+    g_gamma, g_v = grads
+    eps = 1e-6
+    fd_gamma = (ke(gamma + eps, st.v)[0] - ke(gamma - eps, st.v)[0]) / (2 * eps)
+    assert float(g_gamma) == pytest.approx(float(fd_gamma), rel=1e-4)
+    direction = jnp.asarray(np.random.default_rng(3).normal(size=st.v.shape))
+    epsv = 1e-7
+    fd_v = (ke(gamma, st.v + epsv * direction)[0] - ke(gamma, st.v - epsv * direction)[0]) / (2 * epsv)
+    assert float(jnp.sum(g_v * direction)) == pytest.approx(float(fd_v), rel=1e-4)

@@ -1,0 +1,55 @@
+"""Sod and Sedov against their exact solutions (float64).
+
+Sod: volume-weighted L1 density error over -0.4 < x < 0.4 at t = 0.2 (see
+``jaxsph.verify.sod``).  Measured while writing this test: 0.0612 (dx = 1/20),
+0.0446 (1/40), 0.0346 (1/80); observed order 0.46 then 0.37.  Discontinuous
+solutions limit any first-order-dissipative scheme: the shock's L1 share
+converges like h, the contact's only like h^(1/2) (it is smeared by the
+viscosity and never re-steepens), so an order near 0.5 is what to expect.  The
+gates are the measured values plus 15 % (a regression catch, not a tuned pass)
+and an order above 0.3.
+
+Sedov: the shock front (half-height of the density jump in shell averages)
+within 5 % of R_s = xi0 (E t^2/rho)^(1/5) (the issue's criterion); the
+similarity constant itself is recomputed here and checked against the
+published xi0 = 1.15167 (gamma = 5/3; Kim & Ostriker 2015).
+"""
+
+import math
+
+import pytest
+
+from jaxsph.verify import run_sedov, run_sod, sedov_solution
+
+
+@pytest.fixture(scope="module")
+def sod_errors():
+    return {k: run_sod(1 / k, progress=False)["L1_density"] for k in (20, 40)}
+
+
+def test_sod_l1_error(sod_errors):
+    assert sod_errors[20] < 0.0612 * 1.15
+    assert sod_errors[40] < 0.0446 * 1.15
+
+
+def test_sod_converges(sod_errors):
+    order = math.log(sod_errors[20] / sod_errors[40]) / math.log(2)
+    assert order > 0.3, order
+
+
+@pytest.mark.slow
+def test_sod_converges_at_three_resolutions():
+    e = [run_sod(1 / k, progress=False)["L1_density"] for k in (20, 40, 80)]
+    assert e[0] > e[1] > e[2]
+    assert e[2] < 0.0346 * 1.15
+
+
+def test_sedov_similarity_constant():
+    assert sedov_solution.xi0(5 / 3) == pytest.approx(1.15167, abs=2e-4)
+    assert sedov_solution.xi0(1.4) == pytest.approx(1.033, abs=2e-3)
+
+
+def test_sedov_shock_radius(tmp_path):
+    r = run_sedov(20, out_dir=str(tmp_path), progress=False)
+    assert abs(r["rel_error_front"]) < 0.05, r
+    assert len(r["snapshots"]) == 2 and (tmp_path / "sedov.png").exists()
