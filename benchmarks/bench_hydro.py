@@ -9,6 +9,8 @@ small random velocities, in a periodic unit cube, h = 1.2 dx, so ~56 neighbours 
 
 * build: one neighbour-list build (s) and its compile time;
 * rhs: particle-updates/s of one RHS over a prebuilt list (N / time);
+* grad: value-and-gradient of a scalar of one RHS (custom-VJP pair loop), as a
+  multiple of the forward RHS time;
 * step: particle-steps/s of whole predictor-corrector steps in the compiled
   loop, neighbour rebuilds amortised in (skin 0.2, rebuilt when stale);
 * jax-md (``--jaxmd``, if installed): its neighbour_list update + the same
@@ -25,7 +27,7 @@ import sys
 import time
 
 
-def run_one(n: int, x64: bool, jaxmd: bool, steps: int) -> dict:
+def run_one(n: int, x64: bool, jaxmd: bool, steps: int, cpc: int = 1, skin: float = 0.2) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", x64)
@@ -51,10 +53,11 @@ def run_one(n: int, x64: bool, jaxmd: bool, steps: int) -> dict:
     state = make_state(x, v, dx**3, 1.0, 1.0, 1.2 * dx)
     model = Hydro(MaterialSet((gas(5 / 3),)), space=periodic_box((0, 0, 0), (1, 1, 1)),
                   timestep=TimeStepCriteria(courant=0.3))
-    out = {"n": n, "dtype": "float64" if x64 else "float32"}
+    out = {"n": n, "dtype": "float64" if x64 else "float32", "cells_per_cutoff": cpc, "skin": skin}
 
     t0 = time.perf_counter()
-    spec, nl = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=0.2)
+    spec, nl = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
+                                  cells_per_cutoff=cpc)
     out["allocate_s"] = time.perf_counter() - t0
     out["mean_neighbours_in_list"] = float(jnp.mean(nl.count))
     out["max_neighbours"] = spec.max_neighbors
@@ -77,6 +80,18 @@ def run_one(n: int, x64: bool, jaxmd: bool, steps: int) -> dict:
     out["rhs_updates_per_s"] = n / per
     # in-list pairs per second (K slots actually holding a neighbour)
     out["rhs_pairs_per_s"] = float(jnp.sum(nl.count)) / per
+
+    # reverse mode: value-and-gradient of a scalar of one RHS, against the RHS alone
+    def rhs_loss(x, v, u):
+        import dataclasses
+
+        d, _ = model.rhs(dataclasses.replace(state, x=x, v=v, u=u), nl)
+        return jnp.sum(d.v * d.v) + jnp.sum(d.u)
+
+    vg = jax.jit(jax.value_and_grad(rhs_loss, argnums=(0, 1, 2)))
+    first, per = timeit(lambda: vg(state.x, state.v, state.u))
+    out["grad_rhs_s"] = per
+    out["grad_over_forward"] = per / out["rhs_s"]
 
     stepper = PredictorCorrector()
     carry = stepper.init(model, state, nl)
@@ -136,13 +151,16 @@ def main():
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
     ap.add_argument("--jaxmd", action="store_true", help="also time jax-md's neighbour list + density sum")
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--cells-per-cutoff", type=int, default=1)
+    ap.add_argument("--skin", type=float, default=0.2)
     ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.one:
-        print(json.dumps(run_one(a.n[0], a.x64, a.jaxmd, a.steps)))
+        print(json.dumps(run_one(a.n[0], a.x64, a.jaxmd, a.steps, a.cells_per_cutoff, a.skin)))
         return
     for n in a.n:
-        cmd = [sys.executable, __file__, "--one", "--n", str(n), "--steps", str(a.steps)]
+        cmd = [sys.executable, __file__, "--one", "--n", str(n), "--steps", str(a.steps),
+               "--cells-per-cutoff", str(a.cells_per_cutoff), "--skin", str(a.skin)]
         cmd += ["--x64"] if a.x64 else []
         cmd += ["--jaxmd"] if a.jaxmd else []
         res = subprocess.run(cmd, capture_output=True, text=True)
@@ -160,6 +178,7 @@ def main():
                   f"ratio step/jax-md {r['ratio_step_vs_jaxmd']:.1f}, rhs/jax-md {r['ratio_rhs_vs_jaxmd']:.1f}")
         elif "jaxmd_error" in r:
             print(f"           jax-md: {r['jaxmd_error']}")
+        print(f"           grad(RHS) {r['grad_rhs_s']:.3f} s = {r['grad_over_forward']:.1f}x the forward RHS")
         print("           " + json.dumps(r))
 
 

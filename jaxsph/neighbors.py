@@ -45,6 +45,7 @@ class CellListSpec:
     max_neighbors: int
     skin_fraction: float = 0.1
     batch_size: int = 1024
+    cells_per_cutoff: int = 1  # c: cells of size cutoff/c, searched +-c cells per axis
 
     def __post_init__(self):
         if min(self.grid) < 1 or self.range_capacity < 1 or self.max_neighbors < 1:
@@ -73,13 +74,15 @@ class NeighborList(eqx.Module):
         return self.idx != jnp.arange(self.idx.shape[0])[:, None]
 
 
-def _axis_offsets(periodic: bool, n: int) -> tuple[int, ...]:
+def _axis_offsets(periodic: bool, n: int, c: int) -> tuple[int, ...]:
+    offs = range(-c, c + 1)
     if not periodic:
-        return (-1, 0, 1)
-    return tuple(sorted({d % n for d in (-1, 0, 1)}))
+        return tuple(offs)
+    return tuple(sorted({d % n for d in offs}))
 
 
 def _cell_geometry(space: Space, grid, x, active, rc):
+    # rc here is the cell size floor: cutoff / cells_per_cutoff
     """Per-axis origin and cell size, plus a flag when a periodic cell is too small."""
     origins, sizes = [], []
     too_fine = jnp.array(False)
@@ -123,7 +126,8 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
     skin = jnp.asarray(spec.skin_fraction, x.dtype)
     rc = 2.0 * hmax * (1.0 + skin)
 
-    origins, sizes, too_fine = _cell_geometry(space, spec.grid, x, active, rc)
+    cpc = spec.cells_per_cutoff
+    origins, sizes, too_fine = _cell_geometry(space, spec.grid, x, active, rc / cpc)
     cx, cy, cz = _cell_coords(space, spec.grid, x, origins, sizes)
     cid = jnp.where(active, cx + nx * (cy + ny * cz), ncell)
     order = jnp.argsort(cid, stable=True).astype(jnp.int32)
@@ -135,12 +139,12 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
 
     # Static list of neighbour-cell "ranges": (x-lo offset, x-hi offset, dy, dz).
     if space.periodic[0]:
-        xgroups = [(d, d) for d in _axis_offsets(True, nx)]
+        xgroups = [(d, d) for d in _axis_offsets(True, nx, cpc)]
     else:
-        xgroups = [(-1, 1)]
+        xgroups = [(-cpc, cpc)]
     ranges = [(xl, xh, dy, dz) for (xl, xh) in xgroups
-              for dy in _axis_offsets(space.periodic[1], ny)
-              for dz in _axis_offsets(space.periodic[2], nz)]
+              for dy in _axis_offsets(space.periodic[1], ny, cpc)
+              for dz in _axis_offsets(space.periodic[2], nz, cpc)]
     lr = spec.range_capacity
     k_cap = spec.max_neighbors
     slots = jnp.arange(lr, dtype=jnp.int32)
@@ -213,18 +217,19 @@ def staleness(nlist: NeighborList, space: Space, x: Float[Array, "n 3"], h: Floa
 
 
 def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, skin_fraction: float,
-               max_cells: int | None = None) -> tuple[int, int, int]:
+               max_cells: int | None = None, cells_per_cutoff: int = 1) -> tuple[int, int, int]:
     """Cells per axis for the current particle cloud (eager)."""
     n_act = max(int(active.sum()), 1)
     hmax = float(np.max(np.where(active, h, 0.0))) if active.any() else 1.0
     rc = 2.0 * hmax * (1.0 + skin_fraction)
+    cell = rc / cells_per_cutoff
     if max_cells is None:
         max_cells = max(8 * n_act, 64)
     dims = []
     for a in range(3):
         if space.periodic[a]:
-            na = int(math.floor(space.length[a] / rc * (1.0 - 1e-9)))
-            if na < 2:
+            na = int(math.floor(space.length[a] / cell * (1.0 - 1e-9)))
+            if space.length[a] < 2.0 * rc:
                 raise ValueError(
                     f"periodic axis {a}: box length {space.length[a]:g} m is shorter than twice the "
                     f"cutoff {rc:g} m (2*(2h_max)(1+skin)); enlarge the box or reduce h")
@@ -232,7 +237,7 @@ def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, s
         else:
             xa = x[active, a] if active.any() else np.zeros(1)
             extent = float(xa.max() - xa.min())
-            dims.append(max(1, int(math.floor(extent / rc))))
+            dims.append(max(1, int(math.floor(extent / cell))))
     # Keep the cell-start array O(N): coarsen open axes if the cloud is sparse.
     while dims[0] * dims[1] * dims[2] > max_cells:
         a = int(np.argmax([d if not space.periodic[i] else 0 for i, d in enumerate(dims)]))
@@ -243,7 +248,7 @@ def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, s
 
 
 def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, headroom: float = 1.25,
-             batch_size: int = 1024) -> tuple[CellListSpec, NeighborList]:
+             batch_size: int = 1024, cells_per_cutoff: int = 1) -> tuple[CellListSpec, NeighborList]:
     """Choose capacities for the current particles and build the list (eager).
 
     Runs cheap trial builds to measure the longest candidate range and the
@@ -252,14 +257,15 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     x = jnp.asarray(x)
     h = jnp.asarray(h)
     active = jnp.ones(x.shape[0], bool) if active is None else jnp.asarray(active)
-    grid = grid_shape(space, np.asarray(x), np.asarray(h), np.asarray(active), skin_fraction)
-    probe = CellListSpec(grid, 1, 1, skin_fraction, batch_size)
+    grid = grid_shape(space, np.asarray(x), np.asarray(h), np.asarray(active), skin_fraction,
+                      cells_per_cutoff=cells_per_cutoff)
+    probe = CellListSpec(grid, 1, 1, skin_fraction, batch_size, cells_per_cutoff)
     nl = build(probe, space, x, h, active)
     lr = max(1, int(math.ceil(int(nl.max_range) * headroom)))
-    probe = CellListSpec(grid, lr, 1, skin_fraction, batch_size)
+    probe = CellListSpec(grid, lr, 1, skin_fraction, batch_size, cells_per_cutoff)
     nl = build(probe, space, x, h, active)
     k = max(1, int(math.ceil(int(nl.max_count) * headroom)))
-    spec = CellListSpec(grid, lr, k, skin_fraction, batch_size)
+    spec = CellListSpec(grid, lr, k, skin_fraction, batch_size, cells_per_cutoff)
     nl = build(spec, space, x, h, active)
     if bool(nl.overflow):  # cannot happen with exact trial counts; guard against logic errors
         raise RuntimeError(f"neighbour list overflow right after allocation: {spec}")

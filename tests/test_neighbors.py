@@ -131,3 +131,12 @@ def test_staleness_bound_is_exact():
 def test_periodic_box_too_small_is_an_error():
     with pytest.raises(ValueError, match="periodic axis 0"):
         neighbors.allocate(periodic_box((0, 0, 0), (1.0, 5.0, 5.0)), jnp.zeros((2, 3)), jnp.full(2, 0.3))
+
+
+@pytest.mark.parametrize("space", [Space(), periodic_box((0, 0, 0), (3.0, 3.0, 3.0))])
+def test_finer_cells_same_list(space):
+    x = rng.uniform(0, 3, (400, 3))
+    h = rng.uniform(0.1, 0.2, 400)
+    spec, nl = neighbors.allocate(space, jnp.asarray(x), jnp.asarray(h), jnp.ones(400, bool), skin_fraction=0.1,
+                                  cells_per_cutoff=2)
+    assert listed(nl) == brute_force(space, x, h, np.ones(400, bool), 0.1)
