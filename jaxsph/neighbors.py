@@ -82,8 +82,8 @@ def _axis_offsets(periodic: bool, n: int, c: int) -> tuple[int, ...]:
 
 
 def _cell_geometry(space: Space, grid, x, active, rc):
-    # rc here is the cell size floor: cutoff / cells_per_cutoff
-    """Per-axis origin and cell size, plus a flag when a periodic cell is too small."""
+    """Per-axis origin and cell size (at least ``rc`` = cutoff / cells_per_cutoff),
+    plus a flag when a periodic cell is smaller than that."""
     origins, sizes = [], []
     too_fine = jnp.array(False)
     big = jnp.asarray(jnp.finfo(x.dtype).max, x.dtype)
@@ -259,13 +259,11 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     active = jnp.ones(x.shape[0], bool) if active is None else jnp.asarray(active)
     grid = grid_shape(space, np.asarray(x), np.asarray(h), np.asarray(active), skin_fraction,
                       cells_per_cutoff=cells_per_cutoff)
-    probe = CellListSpec(grid, 1, 1, skin_fraction, batch_size, cells_per_cutoff)
-    nl = build(probe, space, x, h, active)
-    lr = max(1, int(math.ceil(int(nl.max_range) * headroom)))
-    probe = CellListSpec(grid, lr, 1, skin_fraction, batch_size, cells_per_cutoff)
-    nl = build(probe, space, x, h, active)
-    k = max(1, int(math.ceil(int(nl.max_count) * headroom)))
-    spec = CellListSpec(grid, lr, k, skin_fraction, batch_size, cells_per_cutoff)
+    spec = CellListSpec(grid, 1, 1, skin_fraction, batch_size, cells_per_cutoff)
+    nl = build(spec, space, x, h, active)
+    spec = dataclasses.replace(spec, range_capacity=max(1, int(math.ceil(int(nl.max_range) * headroom))))
+    nl = build(spec, space, x, h, active)
+    spec = dataclasses.replace(spec, max_neighbors=max(1, int(math.ceil(int(nl.max_count) * headroom))))
     nl = build(spec, space, x, h, active)
     if bool(nl.overflow):  # cannot happen with exact trial counts; guard against logic errors
         raise RuntimeError(f"neighbour list overflow right after allocation: {spec}")
