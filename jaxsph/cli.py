@@ -6,6 +6,11 @@
     jaxsph verify rotation --out DIR [--turns 2]        spinning elastic sphere
     jaxsph verify rings    --out DIR [--dx 0.1] [--t-end 180] [--slab]   colliding rubber rings (2-D)
     jaxsph verify bar      --out DIR                    brittle bar pulled apart (fracture)
+    jaxsph run CONFIG.toml --out DIR           an impact (fragmentation phase) from a config
+    jaxsph run --preset seed-1km --out DIR [--particles N] [--analyze]
+    jaxsph run --resume DIR [CONFIG.toml]      continue a run from its last snapshot
+    jaxsph preset seed-1km > my.toml           a preset as a complete, commented config
+    jaxsph analyze DIR [--time T]              fragments.csv, summary.json and PNG figures
     jaxsph materials            list the material library (SI units, sources)
     jaxsph --version
 """
@@ -131,6 +136,62 @@ def _materials(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    from . import config, runner
+
+    if args.resume:
+        if args.preset or args.particles or args.out:
+            raise config.ConfigError("--resume DIR takes no --preset, --particles or --out (the run's own "
+                                     "config.toml is used; a CONFIG given beside it must be the same)")
+        cfg = config.load(args.config)[0] if args.config else None
+        result = runner.run(cfg, None, args.resume, resume=True, progress=not args.quiet)
+    else:
+        if not args.out:
+            raise config.ConfigError("give --out DIR")
+        if bool(args.preset) == bool(args.config):
+            raise config.ConfigError("give either CONFIG.toml or --preset NAME")
+        if args.preset:
+            text = config.preset_text(args.preset, args.particles)
+        else:
+            if args.particles:
+                raise config.ConfigError("--particles applies to --preset; edit the config's [[bodies]] instead")
+            with open(args.config, encoding="utf-8") as f:
+                text = f.read()
+        try:
+            cfg = config.loads(text)
+        except config.ConfigError as e:
+            raise config.ConfigError(f"{args.config or args.preset}: {e}") from None
+        result = runner.run(cfg, text, args.out, progress=not args.quiet)
+    out = {"out": result["out"], "t": result["t"], "steps": result["steps"], "stop": result["stop"],
+           "snapshots": len(result["snapshots"])}
+    if args.analyze:
+        from . import analysis
+
+        summary = analysis.analyze_run(result["out"])
+        out.update({k: summary[k] for k in ("n_fragments", "largest_fragment_fraction", "bound_mass_fraction",
+                                            "mass_fraction_above_v_esc", "Q_over_QstarD", "M_LR_ls2012")
+                    if k in summary})
+        out["analysis"] = "fragments.csv, summary.json, sfd.png, velocities.png, damage.png, conservation.png"
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _preset(args) -> int:
+    from . import config
+
+    sys.stdout.write(config.preset_text(args.name, args.particles))
+    return 0
+
+
+def _analyze(args) -> int:
+    from . import analysis
+
+    summary = analysis.analyze_run(args.dir, time=args.time, link=args.link, damage_threshold=args.damage_threshold,
+                                   plots=not args.no_plots)
+    print(json.dumps(summary, indent=2, default=float))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH for solid-body collisions.")
     ap.add_argument("--version", action="version", version=f"jaxsph {__version__}")
@@ -151,6 +212,31 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress lines")
     v.set_defaults(func=_verify)
 
+    r = sub.add_parser("run", help="run an impact's fragmentation phase (config file or preset)")
+    r.add_argument("config", nargs="?", help="CONFIG.toml (see `jaxsph preset seed-1km`)")
+    r.add_argument("--out", metavar="DIR", help="output directory (must not hold another run)")
+    r.add_argument("--preset", help="built-in scenario instead of a config (seed-1km)")
+    r.add_argument("--particles", type=int, help="with --preset: particles in the target (default 20000)")
+    r.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last snapshot")
+    r.add_argument("--quiet", action="store_true", help="no progress lines on stderr (the log file still gets them)")
+    r.add_argument("--analyze", action="store_true", help="afterwards run `jaxsph analyze` on the output directory")
+    r.set_defaults(func=_run)
+
+    pr = sub.add_parser("preset", help="print a preset as a complete, commented TOML config")
+    pr.add_argument("name", help="seed-1km")
+    pr.add_argument("--particles", type=int, help="particles in the target")
+    pr.set_defaults(func=_preset)
+
+    an = sub.add_parser("analyze", help="fragments, size-frequency distribution and velocity histograms of a run")
+    an.add_argument("dir", help="run directory")
+    an.add_argument("--time", type=float, help="analyse the snapshot nearest this time [s] (default: the last)")
+    an.add_argument("--link", type=float, default=1.0, help="friends-of-friends link in units of h_i + h_j "
+                    "(default 1: the kernel support)")
+    an.add_argument("--damage-threshold", type=float, dest="damage_threshold",
+                    help="damage-aware: only particles with D below this link")
+    an.add_argument("--no-plots", action="store_true", dest="no_plots")
+    an.set_defaults(func=_analyze)
+
     m = sub.add_parser("materials", help="list the material library")
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=_materials)
@@ -158,10 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .runner import RunError
+    from .simulate import SimulationError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, RunError, SimulationError) as exc:
         print(f"jaxsph: error: {exc}", file=sys.stderr)
         return 2
 

@@ -21,7 +21,7 @@ semi-discrete system (physics-notes 2.2-2.3):
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -295,6 +295,7 @@ class Hydro(eqx.Module):
     u_floor: float = eqx.field(static=True, default=-float("inf"))
     timestep: TimeStepCriteria = eqx.field(static=True, default=TimeStepCriteria())
     batch_size: int = eqx.field(static=True, default=1024)
+    gravity: Any = None  # a ``gravity`` method (e.g. DirectGravity) or None: self-gravity off
 
     def __check_init__(self):
         if self.density not in ("continuity", "summation"):
@@ -337,12 +338,19 @@ class Hydro(eqx.Module):
         out = pair_sum(_Combined(static), nlist.idx, fields, fields, theta, batch_size=self.batch_size)
         act = state.active
         z = lambda a: jnp.where(act, a, 0.0)
-        dv = jnp.stack([z(out["dv0"]), z(out["dv1"]), z(out["dv2"])], axis=1)
+        dv = jnp.stack([z(out["dv0"]), z(out["dv1"]), z(out["dv2"])], axis=1) + self.gravity_acceleration(state)
         drho = z(out["drho"]) if self.density == "continuity" else jnp.zeros_like(rho)
         divv = z(out["divv"])
         deriv = Fields(x=jnp.where(act[:, None], state.v, 0.0), v=dv, rho=drho, u=z(out["du"]),
                        h=z(self.smoothing_rate(state, divv)))
         return deriv, {"p": p, "c": c, "divv": divv}
+
+    def gravity_acceleration(self, state: ParticleState) -> jax.Array:
+        """Self-gravity acceleration of active particles (zeros when gravity is off)."""
+        if self.gravity is None:
+            return jnp.zeros_like(state.v)
+        a = self.gravity.acceleration(state.x, state.m, state.h, state.active)
+        return jnp.where(state.active[:, None], a, 0.0)
 
     def smoothing_rate(self, state: ParticleState, divv) -> jax.Array:
         """dh/dt = h/3 div v for ``smoothing = "divergence"``, held at the bounds; else 0."""

@@ -23,9 +23,12 @@ the state, gzip-compressed):
     /local_strain               (N,)      sigma_max / ((1 - D) E) (written by SnapshotWriter)
     /flaw_log_rank              (N, F)    ln(j / V) of each flaw [ln m^-3] (jaxsph; thresholds
                                           are (exp(.)/k)^(1/m))
+    /body               (N,)    int       body index in the run's config (impact runs; jaxsph)
 
 Root attributes: ``time`` (s), ``step``, ``code`` ("jaxsph"), ``version``,
-``config`` (the run's config text), ``units`` ("SI"), ``sml_convention``.
+``config`` (the run's config text), ``units`` ("SI"), ``sml_convention``;
+impact runs add ``dt`` (mean step of the last segment, s) and
+``cell_list_spec`` (JSON: the neighbour-list capacities, for exact resumes).
 Files are written to a temporary name in the same directory and renamed,
 so a killed run never leaves a truncated snapshot under the final name.
 """
@@ -124,6 +127,32 @@ def read_snapshot(path: str) -> tuple[ParticleState, dict]:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
         attrs["datasets"] = sorted(f.keys())
     return state, attrs
+
+
+def read_snapshot_time(path: str) -> float:
+    """The ``time`` attribute of a snapshot [s] (without reading the particles)."""
+    with h5py.File(path, "r") as f:
+        return float(f.attrs["time"])
+
+
+def read_arrays(path: str) -> tuple[dict, dict]:
+    """Every dataset of a snapshot as numpy arrays in the file's precision, and the attrs
+    (no JAX state: what analysis scripts want)."""
+    with h5py.File(path, "r") as f:
+        missing = [k for k in REQUIRED if k not in f]
+        if missing:
+            raise ValueError(f"snapshot {path}: missing datasets {missing} (need {list(REQUIRED)})")
+        arrays = {k: np.asarray(f[k][...]) for k in f.keys()}
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return arrays, attrs
+
+
+def read_dataset(path: str, name: str) -> np.ndarray:
+    """One dataset of a snapshot (e.g. ``"body"``, ``"p"``) as a numpy array."""
+    with h5py.File(path, "r") as f:
+        if name not in f:
+            raise ValueError(f"snapshot {path}: no dataset /{name}; has {sorted(f.keys())}")
+        return np.asarray(f[name][...])
 
 
 class SnapshotWriter:

@@ -7,11 +7,16 @@ Design (measured in ``../shared/reference/jax-notes.md``):
   x are then one contiguous range of sorted particles, so the 27 neighbour
   cells are 9 index ranges and no dense per-cell buffer is needed.
 * Open (unbounded) axes use a grid of fixed *shape* whose origin and cell
-  size follow the particles at every build; indices are clipped into the
-  grid.  Clipping is monotone and 1-Lipschitz, so two particles whose true
-  cells differ by at most one still do after clipping: the search stays
-  exact however far the debris spreads, it only gets slower (and reports
-  overflow when the per-range capacity no longer suffices).
+  size follow the bulk of the particles (all but the outer 1 % on each
+  side, so a few fast ejecta do not stretch every cell) at every build;
+  indices are clipped into the grid.  Clipping is monotone and 1-Lipschitz,
+  so two particles whose true cells differ by at most one still do after
+  clipping: the search stays exact however far the debris spreads, it only
+  gets slower (and reports overflow when the per-range capacity no longer
+  suffices).
+* The list stays exact while every particle has moved less than its budget
+  (skin x h, or half its measured clearance when it has no neighbour at
+  all; :func:`staleness`).
 * The result is a padded list ``idx[i, k]`` (padding = ``i`` itself) of all
   ``j != i`` with ``|x_i - x_j| < 2 max(h_i, h_j) (1 + skin)``.  The criterion is
   symmetric, so ``j in idx[i]`` iff ``i in idx[j]``; the reverse-mode pair
@@ -46,6 +51,7 @@ class CellListSpec:
     skin_fraction: float = 0.1
     batch_size: int = 1024
     cells_per_cutoff: int = 1  # c: cells of size cutoff/c, searched +-c cells per axis
+    isolated_capacity: int = 256  # isolated particles given their exact clearance per build
 
     def __post_init__(self):
         if min(self.grid) < 1 or self.range_capacity < 1 or self.max_neighbors < 1:
@@ -58,7 +64,10 @@ class NeighborList(eqx.Module):
     """A padded Verlet list and what is needed to know when it goes stale.
 
     ``idx[i, k]`` holds neighbour indices of ``i``; unused slots hold ``i``.
-    ``skin`` is the relative skin the list was built with (cutoff 2 max(h_i, h_j)(1 + skin)).
+    ``skin`` is the relative skin the list was built with (cutoff 2 max(h_i, h_j)(1 + skin));
+    ``budget`` is how far (displacement + 2 x smoothing-length growth, m) each particle may
+    move before the list can miss a pair: skin h_ref, or more for isolated particles (see
+    :func:`staleness`).
     """
 
     idx: Int[Array, "n k"]
@@ -69,6 +78,7 @@ class NeighborList(eqx.Module):
     max_count: Int[Array, ""]
     max_range: Int[Array, ""]
     count: Int[Array, " n"]
+    budget: Float[Array, " n"]
 
     def mask(self) -> Bool[Array, "n k"]:
         return self.idx != jnp.arange(self.idx.shape[0])[:, None]
@@ -79,6 +89,9 @@ def _axis_offsets(periodic: bool, n: int, c: int) -> tuple[int, ...]:
     if not periodic:
         return tuple(offs)
     return tuple(sorted({d % n for d in offs}))
+
+
+BULK_QUANTILE = 0.01  # open axes: fraction of particles on each side that may lie outside the grid
 
 
 def _cell_geometry(space: Space, grid, x, active, rc):
@@ -93,10 +106,15 @@ def _cell_geometry(space: Space, grid, x, active, rc):
             too_fine = too_fine | (cs < rc)
             origins.append(jnp.asarray(space.lo[a], x.dtype))
         else:
-            lo = jnp.min(jnp.where(active, x[:, a], big))
-            hi = jnp.max(jnp.where(active, x[:, a], -big))
-            lo = jnp.where(jnp.any(active), lo, 0.0)
-            hi = jnp.where(jnp.any(active), hi, 0.0)
+            # the grid spans the bulk (BULK_QUANTILE .. 1 - BULK_QUANTILE of the particles) so a
+            # few fast ejecta do not stretch every cell; those outside are clipped into the edge
+            # cells, which keeps the search exact (see the module docstring)
+            xa = jnp.sort(jnp.where(active, x[:, a], big))
+            n_act = jnp.sum(active)
+            k_lo = jnp.floor(BULK_QUANTILE * (n_act - 1)).astype(jnp.int32)
+            k_hi = jnp.maximum(n_act - 1 - k_lo, 0).astype(jnp.int32)
+            lo = jnp.where(jnp.any(active), xa[k_lo], 0.0)
+            hi = jnp.where(jnp.any(active), xa[k_hi], 0.0)
             cs = jnp.maximum(rc, (hi - lo) / grid[a])
             origins.append(lo)
         sizes.append(cs)
@@ -198,8 +216,37 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
     max_count = jnp.max(count)
     max_range = jnp.max(longest)
     overflow = too_fine | (max_range > lr) | (max_count > k_cap)
+    budget = _isolated_budget(space, x, h, active, count, skin, spec.isolated_capacity)
     return NeighborList(idx=idx, x_ref=x, h_ref=h, skin=skin, overflow=overflow,
-                        max_count=max_count, max_range=max_range, count=count)
+                        max_count=max_count, max_range=max_range, count=count, budget=budget)
+
+
+def _isolated_budget(space: Space, x, h, active, count, skin, capacity: int):
+    """skin * h for every particle, and c_i / 2 for up to ``capacity`` isolated ones
+    (no neighbour in the list), c_i = min_j (r_ij - 2 max(h_i, h_j)) their exact clearance
+    by a brute-force scan (capacity x N distance tests)."""
+    n = x.shape[0]
+    base = skin * h
+    k = min(capacity, n)
+    if k == 0:
+        return base
+    (iso,) = jnp.nonzero(active & (count == 0), size=k, fill_value=-1)
+    act_all = active
+
+    def clearance(i):
+        ii = jnp.maximum(i, 0)
+        d2 = 0.0
+        for a in range(3):
+            d = space.wrap_component(x[:, a] - x[ii, a], a)
+            d2 = d2 + d * d
+        gap = jnp.sqrt(d2) - 2.0 * jnp.maximum(h, h[ii])
+        gap = jnp.where(act_all & (jnp.arange(n) != ii), gap, jnp.inf)
+        return jnp.min(gap)
+
+    c = jax.lax.map(clearance, iso)
+    wide = jnp.where(iso >= 0, jnp.maximum(0.5 * c, base[jnp.maximum(iso, 0)]), 0.0)
+    # padding entries (iso = -1) must not touch particle n-1: scatter them out of range
+    return base.at[jnp.where(iso >= 0, iso, n)].max(wide, mode="drop")
 
 
 def staleness(nlist: NeighborList, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"]) -> Float[Array, ""]:
@@ -208,11 +255,16 @@ def staleness(nlist: NeighborList, space: Space, x: Float[Array, "n 3"], h: Floa
     A pair missing from the list had ``r0 >= 2 max(h0_i, h0_j)(1 + s)``.  If every
     particle k satisfies ``|dx_k| + 2 max(dh_k, 0) <= s h0_k``, then
     ``r >= r0 - |dx_i| - |dx_j| >= 2 max(h_i, h_j)``: the pair is still outside
-    the kernel support.  The returned value is ``max_k (|dx_k| + 2 dh_k+) / (s h0_k)``.
+    the kernel support.  An isolated particle i (no list neighbour) may instead use
+    c_i / 2, c_i = min_j (r0_ij - 2 max(h0_i, h0_j)) >= 2 s max h0: a pair of two such
+    particles then needs (c_i + c_j)/2 <= r0_ij - 2 max h0, and a pair with a listed
+    particle c_i/2 + s h0_j <= c_i, both true.  This keeps a few fast, lonely ejecta
+    (the projectile's remains after an impact) from forcing a rebuild every step.
+    The returned value is ``max_k (|dx_k| + 2 dh_k+) / budget_k``.
     """
     d = space.displacement(x, nlist.x_ref)
     dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    used = (dist + 2.0 * jnp.maximum(h - nlist.h_ref, 0.0)) / (nlist.skin * nlist.h_ref)
+    used = (dist + 2.0 * jnp.maximum(h - nlist.h_ref, 0.0)) / nlist.budget
     return jnp.max(jnp.where(jnp.isfinite(used), used, jnp.inf))
 
 
@@ -235,8 +287,9 @@ def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, s
                     f"cutoff {rc:g} m (2*(2h_max)(1+skin)); enlarge the box or reduce h")
             dims.append(na)
         else:
-            xa = x[active, a] if active.any() else np.zeros(1)
-            extent = float(xa.max() - xa.min())
+            xa = np.sort(x[active, a]) if active.any() else np.zeros(1)
+            k = int(math.floor(BULK_QUANTILE * (len(xa) - 1)))
+            extent = float(xa[len(xa) - 1 - k] - xa[k])
             dims.append(max(1, int(math.floor(extent / cell))))
     # Keep the cell-start array O(N): coarsen open axes if the cloud is sparse.
     while dims[0] * dims[1] * dims[2] > max_cells:
@@ -248,11 +301,15 @@ def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, s
 
 
 def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, headroom: float = 1.25,
-             batch_size: int = 1024, cells_per_cutoff: int = 1) -> tuple[CellListSpec, NeighborList]:
+             batch_size: int = 1024, cells_per_cutoff: int = 1,
+             minimum: CellListSpec | None = None) -> tuple[CellListSpec, NeighborList]:
     """Choose capacities for the current particles and build the list (eager).
 
     Runs cheap trial builds to measure the longest candidate range and the
     largest neighbour count exactly, then sizes both with ``headroom``.
+    ``minimum`` (the spec that just overflowed) keeps capacities from shrinking,
+    so a run's re-allocations converge instead of alternating (each one is a
+    recompilation).
     """
     x = jnp.asarray(x)
     h = jnp.asarray(h)
@@ -264,6 +321,9 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     spec = dataclasses.replace(spec, range_capacity=max(1, int(math.ceil(int(nl.max_range) * headroom))))
     nl = build(spec, space, x, h, active)
     spec = dataclasses.replace(spec, max_neighbors=max(1, int(math.ceil(int(nl.max_count) * headroom))))
+    if minimum is not None:
+        spec = dataclasses.replace(spec, range_capacity=max(spec.range_capacity, minimum.range_capacity),
+                                   max_neighbors=max(spec.max_neighbors, minimum.max_neighbors))
     nl = build(spec, space, x, h, active)
     if bool(nl.overflow):  # cannot happen with exact trial counts; guard against logic errors
         raise RuntimeError(f"neighbour list overflow right after allocation: {spec}")

@@ -108,39 +108,54 @@ def advance(model, stepper, spec: CellListSpec, state: ParticleState, nlist: Nei
 class Progress:
     """One-line progress with simulated time, step, dt and a wall-clock ETA."""
 
-    def __init__(self, t0: float, t_end: float, stream=None, enabled: bool = True):
+    def __init__(self, t0: float, t_end: float, stream=None, enabled: bool = True, log=None):
         self.t0, self.t_end, self.wall0 = t0, t_end, time.perf_counter()
         self.stream = stream or sys.stderr
         self.enabled = enabled
+        self.log = log  # an open text file that gets every line too (also when not enabled)
+        self.step_offset = 0  # steps done before this ``simulate`` call (a driver over segments sets it)
+        self.eta_label = "ETA"  # e.g. "ETA to t_max" when the run may stop earlier
 
     def __call__(self, t: float, step: int, dt: float, rebuilds: int):
-        if not self.enabled:
+        if not (self.enabled or self.log):
             return
         wall = time.perf_counter() - self.wall0
         frac = (t - self.t0) / max(self.t_end - self.t0, 1e-300)
         eta = wall * (1 - frac) / frac if frac > 0 else float("nan")
-        print(f"  t = {t:.4e} s ({100 * frac:5.1f} %)  step {step:6d}  dt = {dt:.3e} s  "
-              f"rebuilds {rebuilds:4d}  wall {wall:7.1f} s  ETA {eta:7.1f} s", file=self.stream, flush=True)
+        line = (f"  t = {t:.4e} s ({100 * frac:5.1f} %)  step {step + self.step_offset:6d}  dt = {dt:.3e} s  "
+                f"rebuilds {rebuilds:4d}  wall {wall:7.1f} s  {self.eta_label} {eta:7.1f} s")
+        if self.enabled:
+            print(line, file=self.stream, flush=True)
+        if self.log:
+            print(line, file=self.log, flush=True)
 
 
 def simulate(model, stepper, state: ParticleState, t_end: float, *, t0: float = 0.0,
              output_times: Iterable[float] = (), on_output: Callable | None = None, skin: float = 0.2,
-             steps_per_report: int = 200, progress: bool = True, max_reallocs: int = 20, dt_min: float = 0.0):
-    """Run from ``t0`` to ``t_end``; call ``on_output(t, step, state, nlist, aux)`` at each output time.
+             steps_per_report: int = 200, progress: bool | Progress = True, max_reallocs: int = 20,
+             dt_min: float = 0.0, spec: CellListSpec | None = None):
+    """Run from ``t0`` to ``t_end``; call ``on_output(t, step, state, nlist)`` at each output time.
 
-    Returns ``(state, info)`` where info has steps, rebuilds, reallocations, wall time.
+    ``spec`` reuses the capacities of an earlier call (no re-allocation, no
+    recompilation while they suffice); ``progress`` may be a shared
+    :class:`Progress`.  Returns ``(state, info)`` where info has steps,
+    rebuilds, reallocations, wall time and the final ``spec``.
     """
     outs = sorted(set(float(t) for t in output_times) | {float(t_end)})
     if outs[0] < t0 or outs[-1] > t_end:
         raise ValueError(f"output times must lie in [{t0}, {t_end}], got {outs[0]} .. {outs[-1]}")
-    spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
-                                     batch_size=model.batch_size)
+    nlist = None
+    if spec is not None:
+        nlist = neighbors.build(spec, model.space, state.x, state.h, state.active)
+    if nlist is None or bool(nlist.overflow):
+        spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
+                                         batch_size=model.batch_size, minimum=spec)
     carry = stepper.init(model, state, nlist)
     dtype = state.x.dtype
     t = jnp.asarray(t0, dtype)
     step = jnp.int32(0)
     reallocs, rebuilds = 0, 0
-    prog = Progress(t0, t_end, enabled=progress)
+    prog = progress if isinstance(progress, Progress) else Progress(t0, t_end, enabled=progress)
     wall0 = time.perf_counter()
     if on_output is not None and outs and outs[0] == t0:
         on_output(t0, 0, state, nlist)
@@ -159,7 +174,7 @@ def simulate(model, stepper, state: ParticleState, t_end: float, *, t0: float = 
                     raise SimulationError(f"neighbour capacity overflowed {reallocs} times; last spec {spec}",
                                           state, float(t), int(step))
                 spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active,
-                                                 skin_fraction=skin, batch_size=model.batch_size)
+                                                 skin_fraction=skin, batch_size=model.batch_size, minimum=spec)
                 continue
             if code == NONFINITE:
                 bad = int(st.bad)

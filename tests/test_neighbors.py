@@ -128,6 +128,42 @@ def test_staleness_bound_is_exact():
     assert all(t <= s for t, s in zip(true, have))
 
 
+@pytest.mark.parametrize("space", [Space(), periodic_box((0.0, 0.0, 0.0), (6.0, 6.0, 6.0))])
+def test_isolated_particles_get_their_clearance_and_stay_exact(space):
+    # a cluster plus lonely particles; an isolated particle may move half its exact clearance
+    # (neighbors.staleness): move each lonely one straight at its nearest particle by just under
+    # that budget, the cluster by just under s h, and check no true pair is missing
+    g = np.arange(8) * 0.25  # a cubic cluster, nobody isolated in it (spacing < cutoff 0.48)
+    cluster = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    x = np.concatenate([cluster, [[4.0, 1.0, 1.0], [1.0, 4.6, 1.0], [4.4, 4.4, 4.4]]])
+    nc = len(cluster)
+    local = np.random.default_rng(7)
+    h = np.full(len(x), 0.2)
+    act = np.ones(len(x), bool)
+    spec, nl = neighbors.allocate(space, jnp.asarray(x), jnp.asarray(h), jnp.asarray(act), skin_fraction=0.2)
+    budget = np.asarray(nl.budget)
+    iso = np.nonzero(np.asarray(nl.count) == 0)[0]
+    assert set(iso.tolist()) == {nc, nc + 1, nc + 2}
+    np.testing.assert_allclose(budget[:nc], 0.2 * 0.2)
+    x2 = x.copy()
+    for i in iso:
+        d = x - x[i]
+        for a in range(3):
+            if space.periodic[a]:
+                d[:, a] -= space.length[a] * np.round(d[:, a] / space.length[a])
+        r = np.linalg.norm(d, axis=1)
+        r[i] = np.inf
+        j = int(np.argmin(r))
+        assert budget[i] == pytest.approx(0.5 * (r[j] - 0.4), rel=1e-9)  # half the clearance
+        assert budget[i] > 2 * 0.2 * 0.2
+        x2[i] = x[i] + 0.999 * budget[i] * d[j] / r[j]
+    step = local.normal(size=(nc, 3))
+    x2[:nc] += 0.999 * 0.04 * step / np.linalg.norm(step, axis=1, keepdims=True)
+    assert float(neighbors.staleness(nl, space, jnp.asarray(x2), jnp.asarray(h))) < 1.0
+    true = brute_force(space, x2, h, act, 0.0)
+    assert all(t <= s for t, s in zip(true, listed(nl)))
+
+
 def test_periodic_box_too_small_is_an_error():
     with pytest.raises(ValueError, match="periodic axis 0"):
         neighbors.allocate(periodic_box((0, 0, 0), (1.0, 5.0, 5.0)), jnp.zeros((2, 3)), jnp.full(2, 0.3))

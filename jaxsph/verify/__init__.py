@@ -189,6 +189,7 @@ def run_rotation(turns: float = 2.0, out_dir: str | None = None, integrator: str
 def run_rings(dx: float = 0.1, t_end: float = 180.0, out_dir: str | None = None,
               integrator: str = "predictor_corrector", progress: bool = True, dim: int = 2) -> dict:
     """Colliding rubber rings; see ``verify.rings``."""
+    from ..fragments import friends_of_friends
     from . import rings
 
     plt = _plt()
@@ -214,7 +215,8 @@ def run_rings(dx: float = 0.1, t_end: float = 180.0, out_dir: str | None = None,
     xy = np.asarray(final.x[:, :2])
     main, strays = [], []
     for k in (0, 1):
-        g = rings.fof_groups(xy[body == k], link)
+        pts = np.column_stack([xy[body == k], np.zeros(int(np.sum(body == k)))])
+        g = friends_of_friends(pts, np.full(len(pts), 0.5 * link))  # pairs closer than the support
         labels, counts = np.unique(g, return_counts=True)
         main.append(np.nonzero(body == k)[0][g == labels[np.argmax(counts)]])
         strays.append(int(np.sum(body == k) - counts.max()))

@@ -84,33 +84,3 @@ def ring_separation(state, body) -> float:
     """Gap between the rings along x: min x of ring 1 minus max x of ring 0."""
     x = np.asarray(state.x[:, 0])
     return float(x[body == 1].min() - x[body == 0].max())
-
-
-def fof_groups(xy: np.ndarray, link: float) -> np.ndarray:
-    """Friends-of-friends labels of 2-D points (grid hashing + union-find; eager numpy)."""
-    n = len(xy)
-    parent = np.arange(n)
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    cell = np.floor(xy / link).astype(np.int64)
-    buckets: dict = {}
-    for i, c in enumerate(map(tuple, cell)):
-        buckets.setdefault(c, []).append(i)
-    for (cx, cy), members in buckets.items():
-        cand = []
-        for ox in (-1, 0, 1):
-            for oy in (-1, 0, 1):
-                cand.extend(buckets.get((cx + ox, cy + oy), ()))
-        cand = np.asarray(cand)
-        for i in members:
-            d = np.hypot(*(xy[cand] - xy[i]).T)
-            for j in cand[d < link]:
-                ri, rj = find(i), find(int(j))
-                if ri != rj:
-                    parent[ri] = rj
-    return np.array([find(i) for i in range(n)])

@@ -1,0 +1,345 @@
+"""Run configurations in TOML: schema, validation, presets (SI units).
+
+One schema (:data:`SCHEMA`) lists every key with its default, unit and
+meaning; validation walks a parsed file against it, so an unknown key or a
+bad value is an error that names the key (``bodies[1].radius = -3.0: must be
+positive (m)``).  :func:`preset_text` prints a preset as a complete,
+commented config from the same schema, and :func:`load` reads it back to
+exactly the preset's values.
+
+Sections: ``[run]`` (times, outputs, integrator, precision, seed),
+``[run.settle]`` (the automatic end criterion), ``[physics]`` (model
+switches), ``[materials.NAME]`` (overrides of library materials),
+``[[bodies]]`` (one table per body) and ``[impact]`` (projectile geometry).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import tomllib
+from typing import Any, Callable
+
+from . import materials as _materials
+
+AUTO = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    default: Any
+    unit: str
+    doc: str
+    check: Callable[[Any], str | None] | None = None  # returns an error message or None
+    kind: tuple = ()  # accepted Python types; () = type of the default
+
+
+def _positive(v):
+    return None if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and math.isfinite(v) \
+        else "must be a positive number"
+
+
+def _nonneg(v):
+    return None if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 and math.isfinite(v) \
+        else "must be a number >= 0"
+
+
+def _choice(*opts):
+    return lambda v: None if v in opts else f"choose one of {list(opts)}"
+
+
+def _vec3(v):
+    ok = isinstance(v, list) and len(v) == 3 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                     and math.isfinite(a) for a in v)
+    return None if ok else "must be a list of three finite numbers"
+
+
+def _auto_or_positive(v):
+    return None if v == AUTO else _positive(v)
+
+
+NUM = (int, float)
+
+RUN = {
+    "name": Key("run", "", "file-name stem of the snapshots (NAME.NNNN.h5)"),
+    "end_time": Key(AUTO, "s", "end of the fragmentation phase, or \"auto\": stop once damage has settled "
+                    "(see [run.settle]), at the latest at t_max", _auto_or_positive, (str, int, float)),
+    "t_max": Key(AUTO, "s", "latest end for end_time = \"auto\"; \"auto\" = 3600 s x R_target/50 km (OpenSPH's "
+                 "default SPH phase)", _auto_or_positive, (str, int, float)),
+    "output_interval": Key(0.25, "s", "time between outputs (snapshot + diagnostics row)", _positive, NUM),
+    "output_times": Key([], "s", "extra output times (must lie within the run)", None, (list,)),
+    "integrator": Key("predictor_corrector", "", "time stepper",
+                      _choice("predictor_corrector", "euler", "leapfrog", "heun", "bosh3", "tsit5", "dopri5")),
+    "precision": Key("float64", "", "floating-point precision of the state", _choice("float64", "float32")),
+    "seed": Key(0, "", "jax.random seed for lattice jitter and Weibull flaws", None, (int,)),
+    "max_flaws": Key(40, "", "capacity of each particle's flaw list (Benz-Asphaug N ln N deal)",
+                     lambda v: None if isinstance(v, int) and v >= 1 else "must be an integer >= 1", (int,)),
+    "skin": Key(0.2, "cutoff", "Verlet-list skin as a fraction of the kernel support (larger: fewer list "
+                "rebuilds, more candidate pairs)", _positive, NUM),
+    "steps_per_report": Key(200, "", "time steps between progress lines",
+                            lambda v: None if isinstance(v, int) and v >= 1 else "must be an integer >= 1", (int,)),
+}
+
+SETTLE = {
+    "min_crossings": Key(5.0, "sound-crossing times 2R/c_L of the target", "earliest automatic end", _positive, NUM),
+    "window_crossings": Key(2.0, "sound-crossing times", "window over which damage must not change", _positive, NUM),
+    "tolerance": Key(1e-3, "", "largest change of the mass-weighted mean damage and of the fully damaged mass "
+                     "fraction over the window", _positive, NUM),
+    "flow_tolerance": Key(1e-2, "", "largest relative change of the kinetic energy over the window (the ejecta "
+                          "flow field is established)", _positive, NUM),
+}
+
+PHYSICS = {
+    "conventions": Key("benz_asphaug", "", "solid-body conventions (jaxsph.solid.Solid.compatible)",
+                       _choice("benz_asphaug", "opensph", "miluphcuda")),
+    "gravity": Key("off", "", "self-gravity: \"off\" (negligible for km bodies in this phase), \"direct\" "
+                   "(exact softened sum) or \"mesh\" (particle-mesh FFT, for large N)",
+                   _choice("off", "direct", "mesh")),
+    "softening": Key(1.0, "h", "direct gravity: softening radius in smoothing lengths", _positive, NUM),
+    "gravity_cells": Key(64, "", "mesh gravity: grid cells per axis over the bodies' extent",
+                         lambda v: None if isinstance(v, int) and v >= 8 else "must be an integer >= 8", (int,)),
+    "artificial_stress": Key(False, "", "Monaghan (2000) tensile-instability correction", None, (bool,)),
+    "correction": Key(False, "", "linear-consistency kernel-gradient correction of the velocity gradient",
+                      None, (bool,)),
+    "courant": Key(0.3, "", "Courant number (on h and the longitudinal sound speed + viscosity)", _positive, NUM),
+    "acceleration_limit": Key(0.25, "", "dt <= f sqrt(h/|a|); 0 = off", _nonneg, NUM),
+    "damage_limit": Key(0.7, "", "dt <= f (d + 0.01)/(dd/dt) (miluphcuda's damage step); 0 = off", _nonneg, NUM),
+    "stress_limit": Key(0.0, "", "dt <= f |S|/|dS/dt| (OpenSPH's stress criterion); 0 = off", _nonneg, NUM),
+    "smoothing": Key("divergence", "", "h evolution: dh/dt = h/3 div v (\"divergence\"), \"density\" or \"fixed\"",
+                     _choice("divergence", "density", "fixed")),
+    "eta": Key(1.3, "", "h = eta (m/rho)^(1/3) at the start", _positive, NUM),
+    "h_max_factor": Key(10.0, "", "largest h in units of the largest initial h (bounds the cell list)",
+                        _positive, NUM),
+    "av_alpha": Key(1.0, "", "Monaghan viscosity alpha", _nonneg, NUM),
+    "av_beta": Key(2.0, "", "Monaghan viscosity beta", _nonneg, NUM),
+}
+
+BODY = {
+    "name": Key("", "", "unique body name", lambda v: None if v else "must be a non-empty string"),
+    "material": Key("", "", "library material (jaxsph materials)",
+                    lambda v: None if v in _materials.available() else f"unknown material; available: "
+                                                                       f"{_materials.available()}"),
+    "shape": Key("sphere", "", "\"sphere\" (radius) or \"ellipsoid\" (semi_axes)", _choice("sphere", "ellipsoid")),
+    "radius": Key(None, "m", "sphere radius", _positive, NUM),
+    "semi_axes": Key(None, "m", "ellipsoid semi-axes [a, b, c]",
+                     lambda v: _vec3(v) or (None if min(v) > 0 else "must be positive"), (list,)),
+    "particles": Key(None, "", "wanted particle count (the lattice gives about this many); or give spacing",
+                     lambda v: None if isinstance(v, int) and v >= 1 else "must be an integer >= 1", (int,)),
+    "spacing": Key(None, "m", "lattice nearest-neighbour distance; default for a projectile: the target's",
+                   _positive, NUM),
+    "lattice": Key("hcp", "", "\"hcp\" (hexagonal close packing) or \"cubic\"", _choice("hcp", "cubic")),
+    "jitter": Key(0.0, "spacing", "random displacement amplitude (uniform), fraction of the spacing",
+                  lambda v: None if isinstance(v, NUM) and 0 <= v < 0.5 else "must be in [0, 0.5)", NUM),
+    "position": Key([0.0, 0.0, 0.0], "m", "centre (ignored for the projectile of [impact])", _vec3, (list,)),
+    "velocity": Key([0.0, 0.0, 0.0], "m/s", "velocity (ignored for the projectile of [impact])", _vec3, (list,)),
+    "spin": Key([0.0, 0.0, 0.0], "rad/s", "angular-velocity vector of a rigid rotation", _vec3, (list,)),
+}
+
+IMPACT = {
+    "target": Key("target", "", "name of the target body"),
+    "projectile": Key("projectile", "", "name of the projectile body"),
+    "speed": Key(None, "m/s", "impact speed", _positive, NUM),
+    "angle": Key(None, "deg", "impact angle from the surface normal at contact (0 = head on)",
+                 lambda v: None if isinstance(v, NUM) and not isinstance(v, bool) and 0 <= v < 90
+                 else "must be in [0, 90) degrees", NUM),
+    "clearance": Key(AUTO, "m", "gap along the path before contact; \"auto\" = 4 h (two kernel supports)",
+                     _auto_or_positive, (str, int, float)),
+}
+
+MATERIAL_OVERRIDE = ("eos", "strength", "fracture", "rho0")
+
+
+class ConfigError(ValueError):
+    """A bad config key or value; the message names it."""
+
+
+def _check_table(table: dict, schema: dict, where: str, required=()) -> dict:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table")
+    for k in table:
+        if k not in schema:
+            raise ConfigError(f"{where}.{k}: unknown key; known keys: {sorted(schema)}")
+    out = {}
+    for k, spec in schema.items():
+        if k not in table:
+            if k in required:
+                raise ConfigError(f"{where}.{k}: required key is missing ({spec.doc})")
+            out[k] = copy.deepcopy(spec.default)
+            continue
+        v = table[k]
+        kinds = spec.kind or (type(spec.default),)
+        if isinstance(v, bool) and bool not in kinds:
+            raise ConfigError(f"{where}.{k} = {v!r}: wrong type, expected {'/'.join(t.__name__ for t in kinds)}")
+        if not isinstance(v, kinds):
+            raise ConfigError(f"{where}.{k} = {v!r}: wrong type, expected {'/'.join(t.__name__ for t in kinds)}")
+        msg = spec.check(v) if spec.check is not None else None
+        if msg:
+            unit = f" ({spec.unit})" if spec.unit else ""
+            raise ConfigError(f"{where}.{k} = {v!r}: {msg}{unit}")
+        out[k] = v
+    return out
+
+
+def validate(raw: dict) -> dict:
+    """Check a parsed config against the schema; returns it with every default filled in."""
+    known = {"run", "physics", "materials", "bodies", "impact"}
+    for k in raw:
+        if k not in known:
+            raise ConfigError(f"{k}: unknown section; known: {sorted(known)}")
+    run_raw = dict(raw.get("run", {}))
+    settle_raw = run_raw.pop("settle", {})
+    cfg = {"run": _check_table(run_raw, RUN, "run"), "physics": _check_table(raw.get("physics", {}), PHYSICS, "physics")}
+    cfg["run"]["settle"] = _check_table(settle_raw, SETTLE, "run.settle")
+    for t in cfg["run"]["output_times"]:
+        if not isinstance(t, NUM) or isinstance(t, bool) or not math.isfinite(t) or t < 0:
+            raise ConfigError(f"run.output_times: {t!r} is not a time >= 0 (s)")
+    mats = raw.get("materials", {})
+    if not isinstance(mats, dict):
+        raise ConfigError("materials: must be a table of [materials.NAME] overrides")
+    cfg["materials"] = {}
+    for name, ov in mats.items():
+        if name not in _materials.available():
+            raise ConfigError(f"materials.{name}: unknown material; available: {_materials.available()}")
+        for k in ov:
+            if k not in MATERIAL_OVERRIDE:
+                raise ConfigError(f"materials.{name}.{k}: unknown key; known: {list(MATERIAL_OVERRIDE)}")
+        try:
+            _materials.material(name, **ov)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        cfg["materials"][name] = ov
+    bodies = raw.get("bodies", [])
+    if not isinstance(bodies, list) or not bodies:
+        raise ConfigError("bodies: give at least one [[bodies]] table")
+    cfg["bodies"] = []
+    for i, b in enumerate(bodies):
+        where = f"bodies[{i}]"
+        body = _check_table(b, BODY, where, required=("name", "material"))
+        if body["shape"] == "sphere" and (body["radius"] is None or body["semi_axes"] is not None):
+            raise ConfigError(f"{where}: a sphere needs radius (m) and no semi_axes")
+        if body["shape"] == "ellipsoid" and (body["semi_axes"] is None or body["radius"] is not None):
+            raise ConfigError(f"{where}: an ellipsoid needs semi_axes (m) and no radius")
+        if body["particles"] is not None and body["spacing"] is not None:
+            raise ConfigError(f"{where}: give particles or spacing, not both")
+        cfg["bodies"].append(body)
+    names = [b["name"] for b in cfg["bodies"]]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"bodies: names must be unique, got {names}")
+    cfg["impact"] = None
+    if "impact" in raw:
+        imp = _check_table(raw["impact"], IMPACT, "impact", required=("speed", "angle"))
+        for role in ("target", "projectile"):
+            if imp[role] not in names:
+                raise ConfigError(f"impact.{role} = {imp[role]!r}: no body of that name; bodies: {names}")
+        if imp["target"] == imp["projectile"]:
+            raise ConfigError("impact: target and projectile must be different bodies")
+        cfg["impact"] = imp
+    for i, b in enumerate(cfg["bodies"]):
+        is_proj = cfg["impact"] is not None and b["name"] == cfg["impact"]["projectile"]
+        if b["particles"] is None and b["spacing"] is None and not is_proj:
+            raise ConfigError(f"bodies[{i}]: give particles or spacing")
+    return cfg
+
+
+def loads(text: str) -> dict:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config is not valid TOML: {e}") from None
+    return validate(raw)
+
+
+def load(path: str) -> tuple[dict, str]:
+    """(validated config, its text)."""
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    try:
+        return loads(text), text
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+# -- presets --------------------------------------------------------------------------------
+
+PRESETS = {
+    "seed-1km": {
+        "doc": "The seed's case: D = 1 km basalt target, d = 74 m basalt projectile, 5 km/s, 45 deg "
+               "(Q/Q*_D = 9.837 with the Benz & Asphaug 1999 basalt law)",
+        "run": {"name": "seed-1km"},
+        "bodies": [{"name": "target", "material": "basalt", "radius": 500.0, "particles": 20000},
+                   {"name": "projectile", "material": "basalt", "radius": 37.0}],
+        "impact": {"target": "target", "projectile": "projectile", "speed": 5000.0, "angle": 45.0},
+    },
+}
+
+
+def preset(name: str, particles: int | None = None) -> dict:
+    """The raw (unvalidated) preset dict; ``particles`` overrides the target's count."""
+    if name not in PRESETS:
+        raise ConfigError(f"preset {name!r} is unknown; available: {sorted(PRESETS)}")
+    p = copy.deepcopy(PRESETS[name])
+    p.pop("doc")
+    if particles is not None:
+        if particles < 1:
+            raise ConfigError(f"--particles = {particles}: must be >= 1")
+        p["bodies"][0]["particles"] = int(particles)
+    return p
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(a) for a in v) + "]"
+    return str(v)
+
+
+def _table_lines(values: dict, schema: dict, skip_none: bool) -> list[str]:
+    lines = []
+    for k, spec in schema.items():
+        v = values.get(k, spec.default)
+        unit = f" [{spec.unit}]" if spec.unit else ""
+        default = "" if spec.default is None else f" (default {_fmt(spec.default)})"
+        if v is None:
+            if not skip_none:
+                lines.append(f"# {k} ={unit} {spec.doc}")
+            continue
+        lines.append(f"{k} = {_fmt(v)}  #{unit} {spec.doc}{default}")
+    return lines
+
+
+def to_text(raw: dict, title: str = "") -> str:
+    """A complete, commented TOML text of ``raw`` (every key with unit and default)."""
+    out = ["# jaxsph run configuration. SI units; every key is listed with its unit and default.",
+           "# Run it with:  jaxsph run THIS_FILE.toml --out DIR"]
+    if title:
+        out.append(f"# {title}")
+    run = dict(raw.get("run", {}))
+    settle = run.pop("settle", {})
+    out += ["", "[run]"] + _table_lines(run, RUN, False)
+    out += ["", "[run.settle]  # the end criterion of end_time = \"auto\""] + _table_lines(settle, SETTLE, False)
+    out += ["", "[physics]"] + _table_lines(raw.get("physics", {}), PHYSICS, False)
+    out += ["", "# Material overrides, e.g.:", "# [materials.basalt]",
+            "# strength = { yield_stress = 3.5e9 }   # Pa", "# fracture = { set = \"ba99\" }  # or weibull_k [m^-3], "
+            "weibull_m"]
+    for name, ov in raw.get("materials", {}).items():
+        out += ["", f"[materials.{name}]"]
+        for k, v in ov.items():
+            if isinstance(v, dict):
+                out.append(f"{k} = {{ " + ", ".join(f"{a} = {_fmt(b)}" for a, b in v.items()) + " }")
+            else:
+                out.append(f"{k} = {_fmt(v)}")
+    for b in raw.get("bodies", []):
+        out += ["", "[[bodies]]"] + _table_lines(b, BODY, True)
+    if raw.get("impact"):
+        out += ["", "[impact]"] + _table_lines(raw["impact"], IMPACT, False)
+    return "\n".join(out) + "\n"
+
+
+def preset_text(name: str, particles: int | None = None) -> str:
+    return to_text(preset(name, particles), PRESETS[name]["doc"] if name in PRESETS else "")

@@ -1,0 +1,198 @@
+"""Fragments of an SPH state: friends-of-friends components, their properties,
+the size-frequency distribution and the gravitationally bound mass (SI units).
+
+Identification (eager numpy, on snapshots).  Particles i, j are friends when
+|x_i - x_j| < link * (h_i + h_j): with ``link = 1`` that is the kernel support
+2h of equal-h particles ("the interaction distance"; OpenSPH's default
+radius 2 h_i).  A fragment is a connected component.  ``damage_threshold``
+makes it damage-aware: a link also needs both particles' damage D below the
+threshold, so fully fractured material no longer holds fragments together
+(``None`` = geometric only).
+
+Why a bound mass as well.  At the end of a fragmentation phase the rubble of
+a shattered target still touches, so a friends-of-friends search may see one
+body of fully damaged particles (OpenSPH's 2 s run: 99.7 % of the mass in one
+component).  :func:`bound_mass` is the iterative estimate of Benz & Asphaug
+(1999): start from the largest fragment, keep every particle whose speed
+relative to the clump is below the escape speed from the clump's centre,
+sqrt(2 G M / r), recompute M, centre and velocity from the members, repeat
+until membership stops changing.  Report both: ``largest fragment`` is the
+connected one; ``bound mass`` is what gravity will reassemble (the N-body
+phase's largest remnant estimate).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .gravity import G_SI
+
+
+def friend_pairs(x: np.ndarray, radius: np.ndarray, chunk: int = 2_000_000):
+    """All pairs (i < j) with |x_i - x_j| < radius_i + radius_j (cell hashing; numpy)."""
+    n = len(x)
+    if n < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cell = 2.0 * float(radius.max())
+    lo = x.min(axis=0)
+    c = np.floor((x - lo) / cell).astype(np.int64)
+    dims = c.max(axis=0) + 3
+    key = ((c[:, 0] + 1) * dims[1] + (c[:, 1] + 1)) * dims[2] + (c[:, 2] + 1)
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    I, J = [], []
+    for ox in (-1, 0, 1):
+        for oy in (-1, 0, 1):
+            for oz in (-1, 0, 1):
+                nkey = key + (ox * dims[1] + oy) * dims[2] + oz
+                start = np.searchsorted(skey, nkey, "left")
+                stop = np.searchsorted(skey, nkey, "right")
+                cnt = stop - start
+                for lo_i in range(0, n, max(1, chunk // max(1, int(cnt.max(initial=1))))):
+                    sl = slice(lo_i, min(n, lo_i + max(1, chunk // max(1, int(cnt.max(initial=1))))))
+                    ii = np.repeat(np.arange(n)[sl], cnt[sl])
+                    offs = np.arange(len(ii)) - np.repeat(np.cumsum(cnt[sl]) - cnt[sl], cnt[sl])
+                    jj = order[np.repeat(start[sl], cnt[sl]) + offs]
+                    keep = ii < jj
+                    ii, jj = ii[keep], jj[keep]
+                    d2 = np.sum((x[ii] - x[jj]) ** 2, axis=1)
+                    close = d2 < (radius[ii] + radius[jj]) ** 2
+                    I.append(ii[close])
+                    J.append(jj[close])
+    return np.concatenate(I), np.concatenate(J)
+
+
+def components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Connected-component labels (smallest member index) of the graph with edges (i, j)."""
+    label = np.arange(n)
+    while True:
+        # hook: each edge pulls both ends to the smaller root; then compress paths
+        li, lj = label[i], label[j]
+        low = np.minimum(li, lj)
+        changed = False
+        new = label.copy()
+        np.minimum.at(new, li, low)
+        np.minimum.at(new, lj, low)
+        while True:
+            nxt = new[new]
+            if np.array_equal(nxt, new):
+                break
+            new = nxt
+        changed = not np.array_equal(new, label)
+        label = new
+        if not changed:
+            return label
+
+
+def friends_of_friends(x, h, link: float = 1.0, damage=None, damage_threshold: float | None = None,
+                       active=None) -> np.ndarray:
+    """Fragment label of every particle (-1 for inactive ones); see the module docstring."""
+    x = np.asarray(x, np.float64)
+    h = np.asarray(h, np.float64)
+    n = len(x)
+    act = np.ones(n, bool) if active is None else np.asarray(active, bool)
+    idx = np.nonzero(act)[0]
+    i, j = friend_pairs(x[idx], link * h[idx])
+    if damage_threshold is not None:
+        if damage is None:
+            raise ValueError("damage_threshold needs the damage D of every particle")
+        D = np.asarray(damage, np.float64)[idx]
+        ok = (D[i] < damage_threshold) & (D[j] < damage_threshold)
+        i, j = i[ok], j[ok]
+    lab = components(len(idx), i, j)
+    out = np.full(n, -1, np.int64)
+    out[idx] = idx[lab]
+    return out
+
+
+@dataclasses.dataclass
+class Fragments:
+    """Per-fragment properties, sorted by decreasing mass (arrays of length n_fragments).
+
+    mass [kg], diameter [m] = (6 M / (pi rho0))^(1/3) with rho0 the members'
+    mass-weighted reference density, position [m], velocity [m/s] (centre of
+    mass), spin [rad/s] (angular-velocity vector from the members' angular
+    momentum about the centre of mass and their inertia tensor, each particle
+    counted as a uniform sphere of its own volume), particles (count),
+    damage (mass-weighted mean D).  ``label`` maps particles to fragment rank.
+    """
+
+    mass: np.ndarray
+    diameter: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    spin: np.ndarray
+    particles: np.ndarray
+    damage: np.ndarray
+    label: np.ndarray
+
+    def __len__(self):
+        return len(self.mass)
+
+
+def properties(labels, x, v, m, rho0, damage=None) -> Fragments:
+    labels = np.asarray(labels)
+    x, v, m, rho0 = (np.asarray(a, np.float64) for a in (x, v, m, rho0))
+    D = np.zeros_like(m) if damage is None else np.asarray(damage, np.float64)
+    sel = labels >= 0
+    uniq, inv = np.unique(labels[sel], return_inverse=True)
+    k = len(uniq)
+    M = np.bincount(inv, m[sel], k)
+    X = np.stack([np.bincount(inv, m[sel] * x[sel, a], k) for a in range(3)], 1) / M[:, None]
+    V = np.stack([np.bincount(inv, m[sel] * v[sel, a], k) for a in range(3)], 1) / M[:, None]
+    vol = np.bincount(inv, m[sel] / rho0[sel], k)
+    rho_f = M / vol
+    dx = x[sel] - X[inv]
+    dv = v[sel] - V[inv]
+    L = np.stack([np.bincount(inv, w, k) for w in (m[sel][:, None] * np.cross(dx, dv)).T], 1)
+    r_p = (3.0 * m[sel] / (4.0 * np.pi * rho0[sel])) ** (1.0 / 3.0)
+    self_I = 0.4 * m[sel] * r_p**2
+    I = np.zeros((k, 3, 3))
+    r2 = np.sum(dx * dx, axis=1)
+    for a in range(3):
+        for b in range(3):
+            w = m[sel] * ((r2 if a == b else 0.0) - dx[:, a] * dx[:, b]) + (self_I if a == b else 0.0)
+            I[:, a, b] = np.bincount(inv, w, k)
+    spin = np.linalg.solve(I, L[:, :, None])[:, :, 0]
+    Dm = np.bincount(inv, m[sel] * D[sel], k) / M
+    order = np.argsort(-M, kind="stable")
+    rank = np.empty(k, np.int64)
+    rank[order] = np.arange(k)
+    lab = np.full(len(labels), -1, np.int64)
+    lab[sel] = rank[inv]
+    return Fragments(mass=M[order], diameter=(6.0 * M[order] / (np.pi * rho_f[order])) ** (1.0 / 3.0),
+                     position=X[order], velocity=V[order], spin=spin[order],
+                     particles=np.bincount(inv, minlength=k)[order], damage=Dm[order], label=lab)
+
+
+def bound_mass(x, v, m, seed_members, G: float = G_SI, max_iter: int = 100):
+    """Benz & Asphaug (1999) iterative bound mass around ``seed_members`` (bool mask).
+
+    Returns (mask of bound particles, bound mass [kg], iterations)."""
+    x, v, m = (np.asarray(a, np.float64) for a in (x, v, m))
+    member = np.asarray(seed_members, bool).copy()
+    if not member.any():
+        raise ValueError("bound_mass: the seed clump is empty")
+    for it in range(1, max_iter + 1):
+        M = m[member].sum()
+        X = (m[member, None] * x[member]).sum(0) / M
+        V = (m[member, None] * v[member]).sum(0) / M
+        r = np.linalg.norm(x - X, axis=1)
+        # the clump's own mass minus the particle's (a member does not bind itself)
+        Meff = M - np.where(member, m, 0.0)
+        v2 = np.sum((v - V) ** 2, axis=1)
+        new = v2 < 2.0 * G * Meff / np.maximum(r, 1e-300)
+        if not new.any():
+            return new, 0.0, it
+        if np.array_equal(new, member):
+            return member, float(m[member].sum()), it
+        member = new
+    return member, float(m[member].sum()), max_iter
+
+
+def cumulative_sfd(diameter) -> tuple[np.ndarray, np.ndarray]:
+    """(D sorted decreasing, N(>=D)) -- the cumulative size-frequency distribution."""
+    d = np.sort(np.asarray(diameter, np.float64))[::-1]
+    return d, np.arange(1, len(d) + 1)

@@ -1,0 +1,190 @@
+"""Self-gravity: the seed's Poisson equation, nabla^2 Phi = 4 pi G rho, for particles.
+
+Softening.  Each particle is a uniform sphere of radius eps_i = softening * h_i;
+a pair uses eps_ij = (eps_i + eps_j)/2 (symmetric, so momentum is conserved
+exactly -- miluphcuda's receiver-only h_i is not), with the field of a uniform
+sphere inside it:
+
+    a_i = -G sum_j m_j r_ij / max(r_ij, eps_ij)^3
+    Phi_ij = -G m_j / r_ij                       for r_ij >= eps_ij
+           = -G m_j (3 eps^2 - r^2) / (2 eps^3)  inside
+
+(continuous potential and force).  ``softening = 1`` (eps = h) keeps the
+force error below the SPH discretisation error for particles one smoothing
+length apart.
+
+Methods.  :class:`DirectGravity` is the exact O(N^2) sum, tiled: receivers in
+blocks of ``tile`` and sources streamed in blocks of ``tile`` (``lax.map`` over
+a ``lax.scan``), so memory is O(tile^2), never O(N^2).  :class:`MeshGravity`
+is the fast method for large N: particle-mesh with isolated boundaries
+(O(N + M^3 log M)), jittable and differentiable.  jaxfmm (a JAX fast multipole
+code) was evaluated first (BENCHMARKS.md): accurate and fast, but its tree is
+built on the host with data-dependent shapes (its fully-jitted variant gave
+3e-2 position gradients) and it has no softening, so it does not fit inside
+the compiled step loop.
+
+For the fragmentation phase of km-sized bodies gravity is negligible
+(g = GM/R^2 = 3.8e-4 m/s^2 at the seed's target: 0.014 m/s over 36 s
+against fragment speeds of m/s to km/s), so impact presets switch it off by
+default; the N-body phase (issue 5) is where it matters.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+G_SI = 6.674e-11  # m^3 kg^-1 s^-2 (CODATA 2018: 6.67430e-11)
+
+
+def _pair(xi, ei, xj, mj, ej, same):
+    """Acceleration and potential at receivers (bi,) from sources (bj,) [per unit G]."""
+    d = xj[None, :, :] - xi[:, None, :]
+    r2 = jnp.sum(d * d, axis=-1)
+    eps = 0.5 * (ei[:, None] + ej[None, :])
+    r2s = jnp.where(same, 1.0, r2)
+    r = jnp.sqrt(r2s)
+    inside = r < eps
+    inv3 = jnp.where(inside, 1.0 / eps**3, 1.0 / (r2s * r))
+    w = jnp.where(same, 0.0, mj[None, :] * inv3)
+    acc = jnp.sum(w[..., None] * d, axis=1)
+    phi = jnp.where(inside, -(3.0 * eps**2 - r2s) / (2.0 * eps**3), -1.0 / r)
+    pot = jnp.sum(jnp.where(same, 0.0, mj[None, :] * phi), axis=1)
+    return acc, pot
+
+
+def _blocks(a, tile, fill=0.0):
+    n = a.shape[0]
+    pad = (-n) % tile
+    a = jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)]) if pad else a
+    return a.reshape((-1, tile) + a.shape[1:])
+
+
+class DirectGravity(eqx.Module):
+    """Exact softened direct sum, tiled to O(tile^2) memory."""
+
+    G: float = G_SI
+    softening: float = 1.0
+    tile: int = eqx.field(static=True, default=1024)
+
+    def field(self, x: Float[Array, "n 3"], m: Float[Array, " n"], h: Float[Array, " n"],
+              active: Bool[Array, " n"]) -> tuple[Float[Array, "n 3"], Float[Array, " n"]]:
+        """(acceleration [m s^-2], potential [J/kg]) at every particle from the active ones."""
+        n = x.shape[0]
+        tile = min(self.tile, n)
+        eps = self.softening * h
+        mj = jnp.where(active, m, 0.0)
+        idx = jnp.arange(n)
+        xs, es, ms, js = _blocks(x, tile), _blocks(eps, tile, 1.0), _blocks(mj, tile), _blocks(idx, tile, -1)
+        xr, er, ir = _blocks(x, tile), _blocks(eps, tile, 1.0), _blocks(idx, tile, -2)
+
+        def receiver_block(args):
+            xi, ei, ii = args
+
+            def source_block(carry, src):
+                xj, ej, mjb, jj = src
+                a, p = _pair(xi, ei, xj, mjb, ej, ii[:, None] == jj[None, :])
+                return (carry[0] + a, carry[1] + p), None
+
+            zero = (jnp.zeros_like(xi), jnp.zeros_like(ei))
+            (a, p), _ = jax.lax.scan(source_block, zero, (xs, es, ms, js))
+            return a, p
+
+        a, p = jax.lax.map(receiver_block, (xr, er, ir))
+        a = a.reshape(-1, 3)[:n] * self.G
+        p = p.reshape(-1)[:n] * self.G
+        return a, p
+
+    def acceleration(self, x, m, h, active):
+        return self.field(x, m, h, active)[0]
+
+
+def potential_energy(gravity, x, m, h, active) -> jax.Array:
+    """W = 1/2 sum_i m_i Phi_i [J] over active particles."""
+    _, phi = gravity.field(x, m, h, active)
+    return 0.5 * jnp.sum(jnp.where(active, m * phi, 0.0))
+
+
+class MeshGravity(eqx.Module):
+    """Particle-mesh gravity with isolated boundaries (Hockney & Eastwood): masses
+    deposited on a ``cells``^3 grid spanning the particles (cloud-in-cell), the
+    potential as the convolution with the Green's function -G/r on a zero-padded
+    (2 cells)^3 grid by FFT, the field by central differences, interpolated back
+    with the same cloud-in-cell weights (so there is no self-force and pairwise
+    forces are equal and opposite on the mesh).
+
+    O(N + cells^3 log cells) per call, static shapes, differentiable.  Accurate
+    beyond a few cells; closer pairs feel a force softened over about a cell
+    (the Green's function is -G/sqrt(r^2 + (cell/2)^2)).  The grid follows the
+    particles' bounding box, so a few far ejecta coarsen it: choose ``cells`` for
+    the extent, and the direct sum for small N (the crossover is in BENCHMARKS.md).
+    """
+
+    G: float = G_SI
+    cells: int = eqx.field(static=True, default=64)
+
+    def field(self, x, m, h, active):
+        n = x.shape[0]
+        ng = self.cells
+        mj = jnp.where(active, m, 0.0)
+        big = jnp.finfo(x.dtype).max
+        lo = jnp.min(jnp.where(active[:, None], x, big), axis=0)
+        hi = jnp.max(jnp.where(active[:, None], x, -big), axis=0)
+        # two spare cells on each side so every stencil (CIC + central difference) stays inside
+        size = jnp.max(hi - lo) * (1.0 + 1e-6) + jnp.finfo(x.dtype).tiny
+        dx = size / (ng - 4)
+        origin = lo - 2.0 * dx
+        s = (x - origin) / dx - 0.5  # cell-centred coordinates
+        i0 = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, ng - 2)
+        f = s - i0
+        corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+
+        def weight(a, b, c):
+            return ((f[:, 0] if a else 1 - f[:, 0]) * (f[:, 1] if b else 1 - f[:, 1])
+                    * (f[:, 2] if c else 1 - f[:, 2]))
+
+        grid = jnp.zeros((ng, ng, ng), x.dtype)
+        for a, b, c in corners:
+            grid = grid.at[i0[:, 0] + a, i0[:, 1] + b, i0[:, 2] + c].add(mj * weight(a, b, c))
+        m2 = 2 * ng
+        k = jnp.arange(m2)
+        d1 = jnp.minimum(k, m2 - k).astype(x.dtype) * dx
+        r2 = d1[:, None, None] ** 2 + d1[None, :, None] ** 2 + d1[None, None, :] ** 2
+        green = -1.0 / jnp.sqrt(r2 + (0.5 * dx) ** 2)
+        padded = jnp.zeros((m2, m2, m2), x.dtype).at[:ng, :ng, :ng].set(grid)
+        phi = jnp.fft.irfftn(jnp.fft.rfftn(padded) * jnp.fft.rfftn(green), s=(m2, m2, m2))[:ng, :ng, :ng]
+        gx = -(jnp.roll(phi, -1, 0) - jnp.roll(phi, 1, 0)) / (2 * dx)
+        gy = -(jnp.roll(phi, -1, 1) - jnp.roll(phi, 1, 1)) / (2 * dx)
+        gz = -(jnp.roll(phi, -1, 2) - jnp.roll(phi, 1, 2)) / (2 * dx)
+        acc = jnp.zeros((n, 3), x.dtype)
+        pot = jnp.zeros(n, x.dtype)
+        for a, b, c in corners:
+            w = weight(a, b, c)
+            ix, iy, iz = i0[:, 0] + a, i0[:, 1] + b, i0[:, 2] + c
+            acc = acc + w[:, None] * jnp.stack([gx[ix, iy, iz], gy[ix, iy, iz], gz[ix, iy, iz]], axis=1)
+            pot = pot + w * phi[ix, iy, iz]
+        return acc * self.G, pot * self.G
+
+    def acceleration(self, x, m, h, active):
+        return self.field(x, m, h, active)[0]
+
+
+GRAVITY = {"direct": DirectGravity, "mesh": MeshGravity}
+
+
+def make_gravity(kind: str, **kw):
+    """'off' -> None, 'direct' (softening = ...) or 'mesh' (cells = ...)."""
+    if kind == "off":
+        return None
+    if kind not in GRAVITY:
+        raise ValueError(f"physics.gravity = {kind!r}: choose 'off', 'direct' or 'mesh'")
+    return GRAVITY[kind](**kw)
+
+
+def uniform_sphere_energy(M: float, R: float, G: float = G_SI) -> float:
+    """-(3/5) G M^2 / R [J]."""
+    return -0.6 * G * M * M / R
+
+

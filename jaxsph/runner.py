@@ -1,0 +1,393 @@
+"""The impact run: a validated config -> scene -> model -> snapshots, diagnostics, log.
+
+Output directory layout (all written by this module)::
+
+    DIR/config.toml          the run's config text, exactly as given (the resume check)
+    DIR/run.json             energetics (Q, Q*_D, Q/Q*_D, ...), particle counts, spacing, version
+    DIR/NAME.NNNN.h5         snapshots (jaxsph.io schema) at t = 0 and every output time,
+                             written atomically; attrs carry time, step, config, version and
+                             the cell-list capacities (so a resumed run compiles the same program)
+    DIR/diagnostics.csv      one row per output: conservation and damage diagnostics
+    DIR/run.log              progress lines and messages
+
+Runs are segmented at output times: each segment starts from the state that
+is also written to the snapshot (neighbour list rebuilt, the stepper's
+carried derivative re-evaluated), so ``--resume`` from a snapshot repeats the
+uninterrupted run exactly.
+
+End of the phase.  ``end_time = "auto"`` stops at the first output at which
+(i) at least ``settle.min_crossings`` sound-crossing times 2R/c_L of the
+target have passed and (ii) over the last ``settle.window_crossings``
+crossing times neither the mass-weighted mean damage nor the fully damaged
+(D >= 0.999) mass fraction changed by more than ``settle.tolerance`` and the
+kinetic energy by more than ``settle.flow_tolerance`` (relative) -- Durda et
+al.'s handoff once "ejecta flow fields [are] established with no further
+fragmentation/damage" made operational -- and at the latest at ``t_max``
+(default 3600 s x R/50 km, OpenSPH's SPH phase).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import glob
+import json
+import math
+import os
+import re
+import sys
+import time
+
+import jax
+import numpy as np
+
+from . import __version__, config as _config, energetics, gravity as _gravity, io, neighbors
+from .equations import ArtificialStress, MonaghanViscosity, TimeStepCriteria
+from .integrate import make_stepper
+from .kernels import CubicSpline
+from .materials import MaterialSet, material
+from .scenario import Body, Impact, build
+from .simulate import Progress, simulate
+from .solid import Solid
+
+DIAGNOSTICS = ("time", "step", "dt", "wall_s", "mass", "px", "py", "pz", "Lx", "Ly", "Lz", "E_kin", "E_int",
+               "E_grav", "E_tot", "mean_damage", "damaged_fraction", "rho_min", "rho_max", "h_max", "rebuilds")
+FULLY_DAMAGED = 0.999
+
+
+class RunError(RuntimeError):
+    """A run that cannot start (bad output directory, resume mismatch); nothing was written."""
+
+
+# -- building the pieces ---------------------------------------------------------------------
+
+def materials_of(cfg: dict) -> MaterialSet:
+    names = []
+    for b in cfg["bodies"]:
+        if b["material"] not in names:
+            names.append(b["material"])
+    return MaterialSet(tuple(material(n, **cfg["materials"].get(n, {})) for n in names))
+
+
+def bodies_of(cfg: dict) -> tuple[list[Body], Impact | None]:
+    imp = cfg["impact"]
+    bodies = []
+    for b in cfg["bodies"]:
+        radius = b["radius"] if b["shape"] == "sphere" else None
+        axes = tuple(b["semi_axes"]) if b["shape"] == "ellipsoid" else None
+        bodies.append(Body(name=b["name"], material=b["material"], radius=radius, semi_axes=axes,
+                           particles=b["particles"], spacing=b["spacing"], lattice=b["lattice"], jitter=b["jitter"],
+                           position=tuple(b["position"]), velocity=tuple(b["velocity"]), spin=tuple(b["spin"])))
+    impact = None
+    if imp is not None:
+        names = [b.name for b in bodies]
+        t = bodies[names.index(imp["target"])]
+        k = names.index(imp["projectile"])
+        if bodies[k].particles is None and bodies[k].spacing is None:
+            bodies[k] = dataclasses.replace(bodies[k], spacing=t.lattice_spacing())
+        impact = Impact(imp["target"], imp["projectile"], float(imp["speed"]), float(imp["angle"]),
+                        None if imp["clearance"] == _config.AUTO else float(imp["clearance"]))
+    return bodies, impact
+
+
+def model_of(cfg: dict, materials: MaterialSet, h0_max: float) -> Solid:
+    ph = cfg["physics"]
+    lim = lambda v: None if v == 0 else float(v)
+    grav_kw = {"direct": {"softening": ph["softening"]}, "mesh": {"cells": ph["gravity_cells"]}}
+    kw = dict(gravity=_gravity.make_gravity(ph["gravity"], **grav_kw.get(ph["gravity"], {})),
+              correction=ph["correction"], eta=ph["eta"], h_max=ph["h_max_factor"] * h0_max)
+    if ph["artificial_stress"]:
+        kw["artificial_stress"] = ArtificialStress(kernel=CubicSpline(), epsilon=0.3, n=4.0, eta=ph["eta"])
+    if ph["conventions"] == "benz_asphaug":
+        # the other conventions bring their own viscosity, smoothing and time-step constants
+        kw.update(viscosity=MonaghanViscosity(alpha=ph["av_alpha"], beta=ph["av_beta"]), smoothing=ph["smoothing"],
+                  timestep=TimeStepCriteria(courant=ph["courant"], acceleration=lim(ph["acceleration_limit"]),
+                                            damage=lim(ph["damage_limit"]), stress=lim(ph["stress_limit"])))
+    return Solid.compatible(ph["conventions"], materials, **kw)
+
+
+def crossing_time(body: Body, mat) -> float:
+    """2R / c_L of a body [s], c_L = sqrt((K + 4 mu/3)/rho0)."""
+    K = mat.strength.get("bulk_modulus", 0.0)
+    mu = mat.strength.get("shear_modulus", 0.0)
+    c = math.sqrt((K + 4.0 * mu / 3.0) / mat.rho0) if K > 0 else math.sqrt(mat.eos.A / mat.rho0)
+    return 2.0 * body.equivalent_radius / c
+
+
+@dataclasses.dataclass
+class Plan:
+    """Everything derived from the config before any compute."""
+
+    cfg: dict
+    text: str
+    materials: MaterialSet
+    bodies: list
+    impact: Impact | None
+    t_end: float          # the latest end (end_time, or t_max for "auto")
+    auto: bool
+    output_times: list
+    crossing: float
+    energetics: dict | None
+
+
+def plan(cfg: dict, text: str) -> Plan:
+    mats = materials_of(cfg)
+    bodies, impact = bodies_of(cfg)
+    for i, b in enumerate(bodies):
+        b.check(f"bodies[{i}]")
+    names = [b.name for b in bodies]
+    main = bodies[names.index(impact.target)] if impact else bodies[0]
+    main_mat = mats.materials[[m.name for m in mats.materials].index(main.material)]
+    run = cfg["run"]
+    auto = run["end_time"] == _config.AUTO
+    t_max = 3600.0 * main.equivalent_radius / 50e3 if run["t_max"] == _config.AUTO else float(run["t_max"])
+    t_end = t_max if auto else float(run["end_time"])
+    bad = [t for t in run["output_times"] if t > t_end]
+    if bad:
+        raise _config.ConfigError(f"run.output_times = {bad}: outside the run [0, {t_end:g}] s")
+    dt_out = float(run["output_interval"])
+    k = int(math.floor(t_end / dt_out * (1 + 1e-12)))
+    outs = sorted({round(i * dt_out, 12) for i in range(1, k + 1)} | {float(t) for t in run["output_times"] if t > 0}
+                  | {t_end})
+    en = None
+    if impact is not None:
+        proj = bodies[names.index(impact.projectile)]
+        rho_p = mats.materials[[m.name for m in mats.materials].index(proj.material)].rho0
+        en = energetics.summary(rho_p * proj.volume, main_mat.rho0 * main.volume, impact.speed, main.equivalent_radius,
+                                main_mat.rho0, main.material, impact.angle)
+    return Plan(cfg, text, mats, bodies, impact, t_end, auto, outs, crossing_time(main, main_mat), en)
+
+
+# -- diagnostics ---------------------------------------------------------------------------------
+
+def diagnostics(state, model, t: float, step: int, dt: float, wall: float, rebuilds: int) -> dict:
+    act = np.asarray(state.active)
+    m = np.asarray(state.m, np.float64)[act]
+    x = np.asarray(state.x, np.float64)[act]
+    v = np.asarray(state.v, np.float64)[act]
+    u = np.asarray(state.u, np.float64)[act]
+    rho = np.asarray(state.rho, np.float64)[act]
+    p = (m[:, None] * v).sum(0)
+    L = (m[:, None] * np.cross(x, v)).sum(0)
+    ek = float(0.5 * np.sum(m * np.sum(v * v, axis=1)))
+    ei = float(np.sum(m * u))
+    eg = float("nan")
+    if model.gravity is not None:
+        eg = float(_gravity.potential_energy(model.gravity, state.x, state.m, state.h, state.active))
+    D = np.asarray(state.damage, np.float64)[act] ** 3 if state.damage is not None else np.zeros_like(m)
+    return {"time": t, "step": step, "dt": dt, "wall_s": wall, "mass": float(m.sum()), "px": p[0], "py": p[1],
+            "pz": p[2], "Lx": L[0], "Ly": L[1], "Lz": L[2], "E_kin": ek, "E_int": ei, "E_grav": eg,
+            "E_tot": ek + ei + (0.0 if math.isnan(eg) else eg), "mean_damage": float(np.sum(m * D) / m.sum()),
+            "damaged_fraction": float(np.sum(m[D >= FULLY_DAMAGED]) / m.sum()), "rho_min": float(rho.min()),
+            "rho_max": float(rho.max()), "h_max": float(np.asarray(state.h)[act].max()), "rebuilds": rebuilds}
+
+
+def settled(history: list[dict], t: float, p: Plan) -> bool:
+    s = p.cfg["run"]["settle"]
+    if t < s["min_crossings"] * p.crossing:
+        return False
+    window = s["window_crossings"] * p.crossing
+    earlier = [r for r in history if r["time"] <= t - window * (1 - 1e-9)]
+    if not earlier:
+        return False
+    a, b = earlier[-1], history[-1]
+    return (abs(b["mean_damage"] - a["mean_damage"]) <= s["tolerance"]
+            and abs(b["damaged_fraction"] - a["damaged_fraction"]) <= s["tolerance"]
+            and abs(b["E_kin"] - a["E_kin"]) <= s["flow_tolerance"] * max(abs(b["E_kin"]), 1e-300))
+
+
+# -- the output directory ---------------------------------------------------------------------------
+
+SNAP_RE = re.compile(r"\.(\d{4,})\.h5$")
+
+
+def snapshots(out_dir: str, name: str | None = None) -> list[str]:
+    pat = os.path.join(out_dir, f"{name or '*'}.*.h5")
+    return sorted((p for p in glob.glob(pat) if SNAP_RE.search(p)), key=lambda p: int(SNAP_RE.search(p).group(1)))
+
+
+def _check_out_dir(out_dir: str, resume: bool) -> None:
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise RunError(f"--out {out_dir!r} exists and is not a directory")
+    if resume:
+        if not os.path.isdir(out_dir):
+            raise RunError(f"--resume {out_dir!r}: no such directory")
+        if not os.path.exists(os.path.join(out_dir, "config.toml")):
+            raise RunError(f"--resume {out_dir!r}: no config.toml there (not a jaxsph run directory)")
+        if not snapshots(out_dir):
+            raise RunError(f"--resume {out_dir!r}: no snapshot to continue from")
+    else:
+        if os.path.isdir(out_dir) and (snapshots(out_dir) or os.path.exists(os.path.join(out_dir, "config.toml"))):
+            raise RunError(f"--out {out_dir!r} already holds a run; continue it with --resume {out_dir} "
+                           f"or choose another directory (nothing was overwritten)")
+    parent = out_dir if os.path.isdir(out_dir) else os.path.dirname(os.path.abspath(out_dir))
+    while not os.path.isdir(parent):
+        parent = os.path.dirname(parent)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunError(f"output directory {out_dir!r} is not writable")
+
+
+class _Log:
+    def __init__(self, path: str, echo: bool):
+        self.f = open(path, "a", encoding="utf-8")
+        self.echo = echo
+
+    def __call__(self, msg: str):
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        print(f"[{stamp}] {msg}", file=self.f, flush=True)
+        if self.echo:
+            print(msg, file=sys.stderr, flush=True)
+
+
+def _spec_attr(spec) -> str:
+    return json.dumps(dataclasses.asdict(spec))
+
+
+def _spec_from_attr(s: str):
+    d = json.loads(s)
+    d["grid"] = tuple(d["grid"])
+    return neighbors.CellListSpec(**d)
+
+
+def _write_csv(path: str, rows: list[dict]) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=DIAGNOSTICS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in DIAGNOSTICS})
+    os.replace(tmp, path)
+
+
+def _read_csv(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: (int(float(v)) if k in ("step", "rebuilds") else float(v)) for k, v in r.items()}
+                for r in csv.DictReader(f)]
+
+
+# -- the run -----------------------------------------------------------------------------------------
+
+def run(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
+    """Run the fragmentation phase of ``cfg`` into ``out_dir`` (or continue it)."""
+    _check_out_dir(out_dir, resume)
+    if resume:
+        with open(os.path.join(out_dir, "config.toml"), encoding="utf-8") as f:
+            stored_text = f.read()
+        stored = _config.loads(stored_text)
+        if cfg is not None and cfg != stored:
+            diff = sorted(k for k in set(cfg) | set(stored) if cfg.get(k) != stored.get(k))
+            raise RunError(f"--resume {out_dir!r}: the given config differs from the run's config.toml "
+                           f"(sections {diff}); resume without a config or with the same one")
+        cfg, text = stored, stored_text
+    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
+    p = plan(cfg, text)
+    name = cfg["run"]["name"]
+    os.makedirs(out_dir, exist_ok=True)
+    log = _Log(os.path.join(out_dir, "run.log"), progress)
+    diag_path = os.path.join(out_dir, "diagnostics.csv")
+    dtype = np.float64 if cfg["run"]["precision"] == "float64" else np.float32
+    if resume:
+        last = snapshots(out_dir, name)[-1]
+        state, attrs = io.read_snapshot(last)
+        t0, step0 = float(attrs["time"]), int(attrs["step"])
+        index = int(SNAP_RE.search(last).group(1)) + 1
+        spec = _spec_from_attr(attrs["cell_list_spec"]) if "cell_list_spec" in attrs else None
+        with open(os.path.join(out_dir, "run.json"), encoding="utf-8") as f:
+            info = json.load(f)
+        body = np.asarray(io.read_dataset(last, "body")) if "body" in attrs["datasets"] else None
+        history = [r for r in _read_csv(diag_path) if r["time"] <= t0 * (1 + 1e-12)]
+        log(f"resuming {out_dir} from {os.path.basename(last)} at t = {t0:.6g} s, step {step0}")
+    else:
+        scene = build(p.bodies, p.materials, jax.random.key(cfg["run"]["seed"]), impact=p.impact,
+                      eta=cfg["physics"]["eta"], max_flaws=cfg["run"]["max_flaws"], dtype=dtype)
+        state, body, t0, step0, index, spec, history = scene.state, scene.body, 0.0, 0, 0, None, []
+        with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
+            f.write(text)
+        info = {"version": __version__, "particles": int(state.n),
+                "particles_per_body": {b.name: int(np.sum(body == i)) for i, b in enumerate(scene.bodies)},
+                "spacing_m": scene.spacing, "crossing_time_s": p.crossing, "t_end_latest_s": p.t_end,
+                "end_criterion": "auto (damage settled)" if p.auto else "fixed end_time",
+                "energetics": p.energetics,
+                "bodies": [dataclasses.asdict(b) for b in scene.bodies],
+                "h0_max": float(np.max(np.asarray(state.h)))}
+        with open(os.path.join(out_dir, "run.json"), "w", encoding="utf-8") as f:
+            json.dump(info, f, indent=2)
+        log(f"jaxsph {__version__}: {state.n} particles ({info['particles_per_body']}), "
+            f"{cfg['run']['precision']}, end {'auto, at most ' if p.auto else ''}{p.t_end:.4g} s")
+        if p.energetics:
+            e = p.energetics
+            log(f"Q = {e['Q']:.4g} J/kg, Q_R = {e['Q_R']:.4g} J/kg, Q*_D = {e['QstarD']:.4g} J/kg "
+                f"[{e['QstarD_law']}], Q/Q*_D = {e['Q_over_QstarD']:.4g}")
+    model = model_of(cfg, p.materials, info["h0_max"])
+    stepper = make_stepper(cfg["run"]["integrator"])
+    prog_log = open(os.path.join(out_dir, "run.log"), "a", encoding="utf-8")
+    prog = Progress(t0, p.t_end, enabled=progress, log=prog_log)
+    if p.auto:
+        prog.eta_label = "ETA to t_max (the run stops once damage settles)"
+    wall0 = time.perf_counter()
+    rebuilds = int(history[-1]["rebuilds"]) if history else 0
+    step = step0
+    reallocs = 0
+    holder = {}
+
+    def keep(t, s, st, nl):
+        holder["nlist"] = nl
+
+    def write(state, t, step, dt, nlist):
+        nonlocal index
+        extra = dict(model.snapshot_fields(state, nlist))
+        extra["number_of_interactions"] = np.asarray(nlist.count, np.int32)
+        if body is not None:
+            extra["body"] = np.asarray(body, np.int32)
+        path = os.path.join(out_dir, f"{name}.{index:04d}.h5")
+        io.write_snapshot(path, state, t, step, config=text, extra=extra,
+                          attrs={"cell_list_spec": _spec_attr(spec), "dt": dt})
+        index += 1
+        return path
+
+    try:
+        if not resume:
+            spec, nl0 = neighbors.allocate(model.space, state.x, state.h, state.active,
+                                           skin_fraction=cfg["run"]["skin"], batch_size=model.batch_size)
+            write(state, 0.0, 0, 0.0, nl0)
+            history.append(diagnostics(state, model, 0.0, 0, 0.0, 0.0, 0))
+            _write_csv(diag_path, history)
+        t = t0
+        stop_reason = "end_time"
+        remaining = [o for o in p.output_times if o > t0 * (1 + 1e-12) + 1e-300]
+        if resume and p.auto and settled(history, t0, p):
+            remaining, stop_reason = [], "already complete (damage had settled)"
+        for t_out in remaining:
+            prog.step_offset = step
+            state, sinfo = simulate(model, stepper, state, t_out, t0=t, on_output=keep, progress=prog, spec=spec,
+                                    steps_per_report=cfg["run"]["steps_per_report"], skin=cfg["run"]["skin"])
+            spec = sinfo["spec"]
+            step += sinfo["steps"]
+            rebuilds += sinfo["rebuilds"]
+            reallocs += sinfo["reallocations"]
+            t = t_out
+            dt = (t_out - history[-1]["time"]) / max(1, sinfo["steps"])
+            row = diagnostics(state, model, t, step, dt, time.perf_counter() - wall0, rebuilds)
+            history.append(row)
+            path = write(state, t, step, dt, holder["nlist"])
+            _write_csv(diag_path, history)
+            e0 = history[0]["E_tot"]
+            log(f"output t = {t:.4g} s, step {step} ({sinfo['reallocations']} re-allocations): "
+                f"{os.path.basename(path)}; mean D = {row['mean_damage']:.4f}, "
+                f"fully damaged {100 * row['damaged_fraction']:.1f} % of mass, E/E0 - 1 = {row['E_tot'] / e0 - 1:.2e}")
+            if p.auto and settled(history, t, p):
+                stop_reason = (f"damage and flow settled (damage change <= {cfg['run']['settle']['tolerance']:g}, "
+                               f"kinetic energy <= {cfg['run']['settle']['flow_tolerance']:g} over "
+                               f"{cfg['run']['settle']['window_crossings']:g} crossing times)")
+                break
+        else:
+            if p.auto:
+                stop_reason = "t_max reached before damage settled"
+    finally:
+        prog_log.close()
+    log(f"done: t = {t:.4g} s, {step} steps, {rebuilds} list rebuilds, {reallocs} re-allocations, "
+        f"{time.perf_counter() - wall0:.1f} s wall; stop: {stop_reason}")
+    return {"t": t, "steps": step, "stop": stop_reason, "out": out_dir, "state": state, "history": history,
+            "snapshots": snapshots(out_dir, name), "info": info}
