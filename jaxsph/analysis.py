@@ -7,8 +7,9 @@ writes, for the chosen snapshot (default: the last):
     summary.json       largest fragment (connected, friends-of-friends), bound mass
                        (Benz & Asphaug 1999 iteration), Q/Q*_D and the laws' M_LR
     sfd.png            log-log cumulative size-frequency distribution N(>D)
-    velocities.png     differential histogram of fragment speeds relative to the
-                       largest remnant, in units of the target's escape speed
+    velocities.png     differential histograms of particle and fragment speeds
+                       relative to the bound clump (or largest fragment), in units of
+                       the target's escape speed (summary: mass fraction above it)
     damage.png         the debris in the impact plane coloured by damage
     conservation.png   energy, momentum and angular-momentum drift per output
 """

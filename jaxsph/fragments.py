@@ -50,8 +50,10 @@ def friend_pairs(x: np.ndarray, radius: np.ndarray, chunk: int = 2_000_000):
                 start = np.searchsorted(skey, nkey, "left")
                 stop = np.searchsorted(skey, nkey, "right")
                 cnt = stop - start
-                for lo_i in range(0, n, max(1, chunk // max(1, int(cnt.max(initial=1))))):
-                    sl = slice(lo_i, min(n, lo_i + max(1, chunk // max(1, int(cnt.max(initial=1))))))
+                # bounded memory: about ``chunk`` candidate pairs at a time
+                per = max(1, chunk // max(1, int(cnt.max(initial=1))))
+                for lo_i in range(0, n, per):
+                    sl = slice(lo_i, min(n, lo_i + per))
                     ii = np.repeat(np.arange(n)[sl], cnt[sl])
                     offs = np.arange(len(ii)) - np.repeat(np.cumsum(cnt[sl]) - cnt[sl], cnt[sl])
                     jj = order[np.repeat(start[sl], cnt[sl]) + offs]
@@ -68,10 +70,9 @@ def components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Connected-component labels (smallest member index) of the graph with edges (i, j)."""
     label = np.arange(n)
     while True:
-        # hook: each edge pulls both ends to the smaller root; then compress paths
+        # hook: each edge pulls both ends' roots to the smaller one; then compress paths
         li, lj = label[i], label[j]
         low = np.minimum(li, lj)
-        changed = False
         new = label.copy()
         np.minimum.at(new, li, low)
         np.minimum.at(new, lj, low)
@@ -80,10 +81,9 @@ def components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
             if np.array_equal(nxt, new):
                 break
             new = nxt
-        changed = not np.array_equal(new, label)
-        label = new
-        if not changed:
+        if np.array_equal(new, label):
             return label
+        label = new
 
 
 def friends_of_friends(x, h, link: float = 1.0, damage=None, damage_threshold: float | None = None,
