@@ -65,12 +65,12 @@ def main(argv=None):
               "particle_updates_per_s": n * res["steps"] / wall, "peak_rss_MiB": round(peak),
               "mean_damage_end": rows[-1]["mean_damage"], "energy_error_end": rows[-1]["E_tot"] / rows[0]["E_tot"] - 1,
               "stress_limit": args.stress_limit, "overrides": args.set,
-              "largest_fragment_fraction": None, "bound_mass_fraction": None, "machine": f"{platform.node()} {platform.processor()} "
+              "largest_remnant_fof_fraction": None, "bound_mass_fraction": None, "machine": f"{platform.node()} {platform.processor()} "
                                                           f"{os.cpu_count()} cores", "out": out}
     from jaxsph import analysis
 
     summ = analysis.analyze_run(out, plots=False)
-    result["largest_fragment_fraction"] = summ["largest_fragment_fraction"]
+    result["largest_remnant_fof_fraction"] = summ["largest_remnant_fof_fraction"]
     result["bound_mass_fraction"] = summ["bound_mass_fraction"]
     result["n_fragments"] = summ["n_fragments"]
     print(json.dumps(result, indent=2))

@@ -4,11 +4,12 @@
 writes, for the chosen snapshot (default: the last):
 
     fragments.csv      one row per fragment, largest first (SI units)
-    summary.json       largest fragment (connected, friends-of-friends), bound mass
+    summary.json       largest remnant and largest fragment (M_LR, M_LF: the biggest and
+                       second biggest connected friends-of-friends bodies), bound mass
                        (Benz & Asphaug 1999 iteration), Q/Q*_D and the laws' M_LR
     sfd.png            log-log cumulative size-frequency distribution N(>D)
     velocities.png     differential histograms of particle and fragment speeds
-                       relative to the bound clump (or largest fragment), in units of
+                       relative to the bound clump (or the largest remnant), in units of
                        the target's escape speed (summary: mass fraction above it)
     damage.png         the debris in the impact plane coloured by damage
     conservation.png   energy, momentum and angular-momentum drift per output
@@ -54,8 +55,10 @@ def analyze_snapshot(path: str, *, link: float = 1.0, damage_threshold: float | 
     speeds = np.linalg.norm(frags.velocity - Vb, axis=1)
     out = {"snapshot": os.path.basename(path), "time": float(attrs["time"]), "particles": int(act.sum()),
            "total_mass": total, "n_fragments": len(frags),
-           "largest_fragment_mass": float(frags.mass[0]), "largest_fragment_fraction": float(frags.mass[0] / total),
-           "second_fragment_fraction": float(frags.mass[1] / total) if len(frags) > 1 else 0.0,
+           # the literature's names: largest remnant M_LR, largest fragment M_LF (the second body)
+           "largest_remnant_fof_mass": float(frags.mass[0]),
+           "largest_remnant_fof_fraction": float(frags.mass[0] / total),
+           "largest_fragment_fof_fraction": float(frags.mass[1] / total) if len(frags) > 1 else 0.0,
            "bound_mass": m_bound, "bound_mass_fraction": m_bound / total, "bound_iterations": iters,
            "link": link, "damage_threshold": damage_threshold, "fragments": frags, "speeds": speeds,
            "v_esc": v_esc, "labels": frags.label, "state": state, "particle_speeds": particle_speeds}
@@ -114,11 +117,11 @@ def analyze_run(out_dir: str, *, snapshot: str | None = None, time: float | None
     write_table(os.path.join(out_dir, "fragments.csv"), frags, speeds)
     summary = {k: v for k, v in res.items() if k not in ("fragments", "speeds", "labels", "state", "particle_speeds")}
     summary["figures"] = {
-        "largest_fragment_fraction": "connected friends-of-friends component (link = "
+        "largest_remnant_fof_fraction": "largest connected friends-of-friends component (link = "
                                      f"{link} x (h_i + h_j)); at the end of the fragmentation phase touching rubble "
-                                     "counts as one body",
+                                     "counts as one body; largest_fragment_fof_fraction is the second largest",
         "bound_mass_fraction": "Benz & Asphaug (1999) iterative gravitationally bound mass around the largest "
-                               "fragment: the estimate of the largest remnant after reaccumulation"}
+                               "friends-of-friends body: the estimate of the largest remnant after reaccumulation"}
     if en:
         q = en["Q_over_QstarD"]
         summary.update({"Q_over_QstarD": q, "M_LR_ls2012": float(energetics.largest_remnant_ls2012(q)),

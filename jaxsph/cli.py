@@ -168,7 +168,7 @@ def _run(args) -> int:
         from . import analysis
 
         summary = analysis.analyze_run(result["out"])
-        out.update({k: summary[k] for k in ("n_fragments", "largest_fragment_fraction", "bound_mass_fraction",
+        out.update({k: summary[k] for k in ("n_fragments", "largest_remnant_fof_fraction", "bound_mass_fraction",
                                             "mass_fraction_above_v_esc", "Q_over_QstarD", "M_LR_ls2012")
                     if k in summary})
         out["analysis"] = "fragments.csv, summary.json, sfd.png, velocities.png, damage.png, conservation.png"

@@ -13,12 +13,14 @@ Why a bound mass as well.  At the end of a fragmentation phase the rubble of
 a shattered target still touches, so a friends-of-friends search may see one
 body of fully damaged particles (OpenSPH's 2 s run: 99.7 % of the mass in one
 component).  :func:`bound_mass` is the iterative estimate of Benz & Asphaug
-(1999): start from the largest fragment, keep every particle whose speed
+(1999): start from the largest component, keep every particle whose speed
 relative to the clump is below the escape speed from the clump's centre,
 sqrt(2 G M / r), recompute M, centre and velocity from the members, repeat
-until membership stops changing.  Report both: ``largest fragment`` is the
-connected one; ``bound mass`` is what gravity will reassemble (the N-body
-phase's largest remnant estimate).
+until membership stops changing.  Report both: the friends-of-friends largest
+remnant is the connected one; the bound mass is what gravity will reassemble
+(the estimate of the largest remnant after the N-body phase).  Names follow the
+literature: largest remnant M_LR (the biggest body), largest fragment M_LF
+(the second biggest).
 """
 
 from __future__ import annotations

@@ -170,7 +170,7 @@ def test_analyze_run(small_run, tmp_path):
     for f in ("fragments.csv", "summary.json", "sfd.png", "velocities.png", "damage.png", "conservation.png"):
         assert (d / f).exists(), f
     s = json.loads((d / "summary.json").read_text())
-    assert 0 < s["largest_fragment_fraction"] <= 1 + 1e-12 and 0 <= s["bound_mass_fraction"] <= 1 + 1e-12
+    assert 0 < s["largest_remnant_fof_fraction"] <= 1 + 1e-12 and 0 <= s["bound_mass_fraction"] <= 1 + 1e-12
     assert "bound" in s["figures"]["bound_mass_fraction"]
     lines = (d / "fragments.csv").read_text().splitlines()
     assert lines[0].startswith("rank,mass_kg,diameter_m") and len(lines) == s["n_fragments"] + 1
