@@ -24,6 +24,7 @@ import os
 import numpy as np
 
 from . import energetics, fragments as fr, io
+from .plotting import pyplot
 
 
 def _reference_density(material_type, attrs) -> np.ndarray:
@@ -75,13 +76,6 @@ def _run_info(out_dir: str) -> dict:
         return json.load(f)
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def write_table(path: str, frags: fr.Fragments, speeds: np.ndarray) -> None:
@@ -134,7 +128,7 @@ def analyze_run(out_dir: str, *, snapshot: str | None = None, time: float | None
 
 
 def _plots(out_dir: str, res: dict, info: dict) -> None:
-    plt = _plt()
+    plt = pyplot()
     frags, speeds, state = res["fragments"], res["speeds"], res["state"]
     t = res["time"]
     # cumulative SFD

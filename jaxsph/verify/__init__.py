@@ -15,6 +15,7 @@ import numpy as np
 from ..integrate import make_stepper
 from ..io import SnapshotWriter
 from ..simulate import simulate
+from ..plotting import pyplot
 
 
 def _run(model, state, t_end, out_dir, name, integrator, progress, n_outputs=2):
@@ -116,13 +117,6 @@ class _Outputs:
         return self.writer.paths if self.writer else []
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def run_rod(nx: int = 40, out_dir: str | None = None, integrator: str = "predictor_corrector",
@@ -130,7 +124,7 @@ def run_rod(nx: int = 40, out_dir: str | None = None, integrator: str = "predict
     """Elastic P wave in a laterally periodic bar; see ``verify.rod``."""
     from . import rod
 
-    plt = _plt()
+    plt = pyplot()
     model, state = rod.setup(nx)
     period = rod.LENGTH / rod.c_long()
     times = np.linspace(0.0, 2 * period, 81)
@@ -157,7 +151,7 @@ def run_rotation(turns: float = 2.0, out_dir: str | None = None, integrator: str
     """Rigidly spinning elastic sphere; see ``verify.rotation``."""
     from . import rotation
 
-    plt = _plt()
+    plt = pyplot()
     model, state = rotation.setup(correction=correction)
     t_end = turns * 2 * np.pi / rotation.OMEGA
     times = np.linspace(0.0, t_end, int(20 * turns) + 1)
@@ -192,7 +186,7 @@ def run_rings(dx: float = 0.1, t_end: float = 180.0, out_dir: str | None = None,
     from ..fragments import friends_of_friends
     from . import rings
 
-    plt = _plt()
+    plt = pyplot()
     model, state, body = rings.setup(dx, dim=dim)
     e0 = rings.energy(state)
 
@@ -264,7 +258,7 @@ def run_bar(out_dir: str | None = None, integrator: str = "predictor_corrector",
     from .. import tensor
     from . import bar
 
-    plt = _plt()
+    plt = pyplot()
     model, state, mat = bar.setup()
     thresholds = np.asarray(frac.activation_thresholds(state.flaw_log_rank, mat.fracture["weibull_k"],
                                                        mat.fracture["weibull_m"]))
