@@ -1,11 +1,14 @@
-"""Self-gravity: evaluations per second of the direct sum and the particle-mesh
-method, and the mesh's force error against the direct sum (issue 4).
+"""Self-gravity: evaluations per second of the direct sum, the Barnes-Hut tree
+(issue 5) and the particle-mesh method (issue 4), and the force errors of the
+tree and the mesh against the direct sum.
 
-    python benchmarks/bench_gravity.py --n 10000 100000 [--cells 64] [--x64]
+    python benchmarks/bench_gravity.py --n 10000 100000 [--theta 0.5] [--cells 64] [--x64]
 
 Particles fill a uniform sphere (an HCP lattice, as the impact scenarios).
-The error is over all particles: RMS of |a_mesh - a_direct| divided by the RMS
-of |a_direct|, and the largest per-particle |a_mesh - a_direct| / RMS |a_direct|.
+The errors are over all particles: RMS of |a - a_direct| divided by the RMS of
+|a_direct|, and the largest per-particle |a - a_direct| / RMS |a_direct| (a
+per-particle relative error is meaningless at the centre of a uniform sphere,
+where a -> 0).
 Timings are after compilation, best of 3 (one call for the direct sum at
 N >= 1e5).  Peak memory is the process's maximum RSS so far.
 """
@@ -24,12 +27,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[10000, 100000])
     ap.add_argument("--cells", type=int, nargs="+", default=[64])
+    ap.add_argument("--theta", type=float, nargs="*", default=[0.5], help="tree opening angles (none: no tree)")
     ap.add_argument("--x64", action="store_true")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", args.x64)
     import numpy as np
 
-    from jaxsph import gravity, scenario
+    from jaxsph import gravity, scenario, tree
     from jaxsph.materials import MaterialSet, material
 
     mats = MaterialSet((material("basalt"),))
@@ -53,7 +57,14 @@ def main(argv=None):
         a_d = np.asarray(a_d, np.float64)
         rms = np.sqrt(np.mean(np.sum(a_d**2, axis=1)))
         row = {"n": st.n, "dtype": str(st.x.dtype), "direct_s": t_d, "direct_evals_per_s": 1 / t_d,
-               "direct_compile_s": c_d}
+               "direct_compile_s": c_d, "direct_particle_updates_per_s": st.n / t_d}
+        for theta in args.theta:
+            (a_t, _), t_t, c_t = timed(tree.TreeGravity(theta=theta), 1 if st.n >= 100000 else 3)
+            err = np.linalg.norm(np.asarray(a_t, np.float64) - a_d, axis=1)
+            key = f"tree{theta:g}"
+            row.update({f"{key}_s": t_t, f"{key}_evals_per_s": 1 / t_t, f"{key}_compile_s": c_t,
+                        f"{key}_rms_rel_error": float(np.sqrt(np.mean(err**2)) / rms),
+                        f"{key}_max_rel_error": float(err.max() / rms), f"{key}_particle_updates_per_s": st.n / t_t})
         for cells in args.cells:
             (a_m, _), t_m, c_m = timed(gravity.MeshGravity(cells=cells), 3)
             err = np.linalg.norm(np.asarray(a_m, np.float64) - a_d, axis=1)

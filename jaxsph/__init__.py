@@ -8,7 +8,12 @@ Modules, one concept each: ``state`` (particle pytree), ``kernels``,
 (bodies and impact geometry), ``energetics`` (Q, Q*_D, remnant laws),
 ``gravity`` (self-gravity), ``config`` (TOML schema and presets), ``runner``
 (impact runs: outputs, diagnostics, resume), ``fragments`` and ``analysis``
-(fragment identification, bound mass, SFD, figures), ``verify``
+(fragment identification, bound mass, SFD, figures); the N-body phase:
+``spheres`` (hard-sphere pytree), ``tree`` (Barnes-Hut gravity and the
+collision search), ``collisions`` (contacts, merging, bounces),
+``reaccumulation`` (leapfrog with collisions, escapers, energy ledger),
+``handoff`` (SPH particles to spheres), ``pipeline`` (the whole chain);
+``verify``
 (verification problems), ``cli``.
 """
 

@@ -148,19 +148,7 @@ def _run(args) -> int:
     else:
         if not args.out:
             raise config.ConfigError("give --out DIR")
-        if bool(args.preset) == bool(args.config):
-            raise config.ConfigError("give either CONFIG.toml or --preset NAME")
-        if args.preset:
-            text = config.preset_text(args.preset, args.particles)
-        else:
-            if args.particles:
-                raise config.ConfigError("--particles applies to --preset; edit the config's [[bodies]] instead")
-            with open(args.config, encoding="utf-8") as f:
-                text = f.read()
-        try:
-            cfg = config.loads(text)
-        except config.ConfigError as e:
-            raise config.ConfigError(f"{args.config or args.preset}: {e}") from None
+        cfg, text = _config_text(args)
         result = runner.run(cfg, text, args.out, progress=not args.quiet)
     out = {"out": result["out"], "t": result["t"], "steps": result["steps"], "stop": result["stop"],
            "snapshots": len(result["snapshots"])}
@@ -173,6 +161,53 @@ def _run(args) -> int:
                     if k in summary})
         out["analysis"] = "fragments.csv, summary.json, sfd.png, velocities.png, damage.png, conservation.png"
     print(json.dumps(out, indent=2))
+    return 0
+
+
+def _config_text(args) -> tuple[dict, str]:
+    from . import config
+
+    if bool(args.preset) == bool(args.config):
+        raise config.ConfigError("give either CONFIG.toml or --preset NAME")
+    if args.preset:
+        text = config.preset_text(args.preset, args.particles)
+    else:
+        if args.particles:
+            raise config.ConfigError("--particles applies to --preset; edit the config's [[bodies]] instead")
+        with open(args.config, encoding="utf-8") as f:
+            text = f.read()
+    try:
+        return config.loads(text), text
+    except config.ConfigError as e:
+        raise config.ConfigError(f"{args.config or args.preset}: {e}") from None
+
+
+def _impact(args) -> int:
+    from . import config, pipeline
+
+    if not args.out:
+        raise config.ConfigError("give --out DIR")
+    cfg, text = _config_text(args)
+    if args.end_time is not None:
+        if not args.end_time > 0:
+            raise config.ConfigError(f"--nbody-end-time = {args.end_time!r}: must be > 0 (s)")
+        cfg["reaccumulation"]["end_time"] = float(args.end_time)
+    out = pipeline.impact(cfg, text, args.out, progress=not args.quiet)
+    keep = ("M_LR_over_M_tot", "M_LF_over_M_tot", "bodies", "Q_over_QstarD", "M_LR_ls2012", "handoff_time_s",
+            "sph_wall_s", "nbody_wall_s", "total_wall_s")
+    print(json.dumps({"out": args.out, **{k: out[k] for k in keep if k in out},
+                      "figures": "sfd_final.png, velocities_final.png, remnant_law.png (and the fragmentation "
+                                 "phase's sfd.png, velocities.png, damage.png, conservation.png)"}, indent=2,
+                     default=float))
+    return 0
+
+
+def _reaccumulate(args) -> int:
+    from . import config, pipeline
+
+    cfg, text = (config.load(args.config) if args.config else (None, None))
+    out = pipeline.reaccumulate_file(args.snapshot, args.out, cfg, text, progress=not args.quiet)
+    print(json.dumps(out, indent=2, default=float))
     return 0
 
 
@@ -222,8 +257,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--analyze", action="store_true", help="afterwards run `jaxsph analyze` on the output directory")
     r.set_defaults(func=_run)
 
+    im = sub.add_parser("impact", help="the whole chain: fragmentation, handoff, reaccumulation (N-body), analysis")
+    im.add_argument("config", nargs="?", help="CONFIG.toml (see `jaxsph preset seed-1km`)")
+    im.add_argument("--out", metavar="DIR", help="output directory (must not hold another run)")
+    im.add_argument("--preset", help="built-in scenario instead of a config: seed-1km, qstar-1km, seed-100km")
+    im.add_argument("--particles", type=int, help="with --preset: particles in the target (default 20000)")
+    im.add_argument("--nbody-end-time", type=float, dest="end_time",
+                    help="override [reaccumulation] end_time [s after the handoff]")
+    im.add_argument("--quiet", action="store_true", help="no progress lines on stderr (run.log still gets them)")
+    im.set_defaults(func=_impact)
+
+    ra = sub.add_parser("reaccumulate", help="rerun the N-body phase alone from a handoff (sphere) snapshot")
+    ra.add_argument("snapshot", help="NAME.handoff.h5 (or any sphere snapshot)")
+    ra.add_argument("--out", metavar="DIR", required=True, help="new output directory")
+    ra.add_argument("--config", help="CONFIG.toml whose [reaccumulation] to use (default: the snapshot's own)")
+    ra.add_argument("--quiet", action="store_true")
+    ra.set_defaults(func=_reaccumulate)
+
     pr = sub.add_parser("preset", help="print a preset as a complete, commented TOML config")
-    pr.add_argument("name", help="seed-1km")
+    pr.add_argument("name", help="seed-1km, qstar-1km or seed-100km")
     pr.add_argument("--particles", type=int, help="particles in the target")
     pr.set_defaults(func=_preset)
 

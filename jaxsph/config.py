@@ -10,7 +10,8 @@ exactly the preset's values.
 Sections: ``[run]`` (times, outputs, integrator, precision, seed),
 ``[run.settle]`` (the automatic end criterion), ``[physics]`` (model
 switches), ``[materials.NAME]`` (overrides of library materials),
-``[[bodies]]`` (one table per body) and ``[impact]`` (projectile geometry).
+``[[bodies]]`` (one table per body), ``[impact]`` (projectile geometry) and
+``[reaccumulation]`` (the N-body phase of ``jaxsph impact``).
 """
 
 from __future__ import annotations
@@ -149,6 +150,43 @@ IMPACT = {
                      _auto_or_positive, (str, int, float)),
 }
 
+def _unit_interval(v):
+    return None if isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0 \
+        else "a restitution coefficient must lie in [0, 1]"
+
+
+def _int_at_least(k):
+    return lambda v: None if isinstance(v, int) and not isinstance(v, bool) and v >= k else f"must be an integer >= {k}"
+
+
+REACCUMULATION = {
+    "end_time": Key(345600.0, "s", "length of the N-body phase after the handoff (Durda et al. 2007: about 4 days)",
+                    _positive, NUM),
+    "output_times": Key(AUTO, "s", "output times after the handoff; \"auto\" = 10, 100, 1000, ... s and the end",
+                        None, (str, list)),
+    "dt_max": Key(10.0, "s", "largest time step (OpenSPH's N-body maximum)", _positive, NUM),
+    "accel_factor": Key(0.2, "", "dt <= f sqrt(r/|a|) (OpenSPH's acceleration criterion)", _positive, NUM),
+    "gravity": Key("tree", "", "\"tree\" (Barnes-Hut, quadrupoles) or \"direct\" (exact sum)",
+                   _choice("tree", "direct")),
+    "theta": Key(0.5, "", "tree opening angle (smaller: more accurate, slower)", _positive, NUM),
+    "collisions": Key("merge", "", "\"merge\" (perfect merging, pkdgrav as in the seed) or \"merge_or_bounce\"",
+                      _choice("merge", "merge_or_bounce")),
+    "merge_speed": Key(0.5, "v_esc", "merge_or_bounce (and overlaps): merge below this fraction of the mutual "
+                       "escape speed (and below breakup spin)", _nonneg, NUM),
+    "restitution_normal": Key(0.5, "", "bounces: normal coefficient of restitution eps_n", _unit_interval, NUM),
+    "restitution_tangential": Key(1.0, "", "bounces: tangential coefficient of restitution eps_t", _unit_interval, NUM),
+    "passes": Key(4, "", "collision passes per step (simultaneous events resolved per pass)", _int_at_least(1), (int,)),
+    "capacity": Key(32, "", "collision candidates per body and step (doubled automatically on overflow)",
+                    _int_at_least(1), (int,)),
+    "aside_distance": Key(AUTO, "m", "escaping bodies (unbound, receding) farther than this from the centre of mass "
+                          "are set aside; \"auto\" = 2 x the target radius", _auto_or_positive, (str, int, float)),
+    "energy_tolerance": Key(1e-2, "", "warn when |E - E0| exceeds this fraction of the energy budget "
+                            "(K0 + |W0| + dissipated + |absorbed|)", _positive, NUM),
+    "keep_intact": Key(False, "", "handoff: turn each intact fragment (friends-of-friends over particles with "
+                       "damage below intact_damage) into one sphere", None, (bool,)),
+    "intact_damage": Key(0.5, "", "handoff: damage D below which particles count as intact", _unit_interval, NUM),
+}
+
 MATERIAL_OVERRIDE = ("eos", "strength", "fracture", "rho0")
 
 
@@ -185,7 +223,7 @@ def _check_table(table: dict, schema: dict, where: str, required=()) -> dict:
 
 def validate(raw: dict) -> dict:
     """Check a parsed config against the schema; returns it with every default filled in."""
-    known = {"run", "physics", "materials", "bodies", "impact"}
+    known = {"run", "physics", "materials", "bodies", "impact", "reaccumulation"}
     for k in raw:
         if k not in known:
             raise ConfigError(f"{k}: unknown section; known: {sorted(known)}")
@@ -193,6 +231,11 @@ def validate(raw: dict) -> dict:
     settle_raw = run_raw.pop("settle", {})
     cfg = {"run": _check_table(run_raw, RUN, "run"), "physics": _check_table(raw.get("physics", {}), PHYSICS, "physics")}
     cfg["run"]["settle"] = _check_table(settle_raw, SETTLE, "run.settle")
+    cfg["reaccumulation"] = _check_table(raw.get("reaccumulation", {}), REACCUMULATION, "reaccumulation")
+    ot = cfg["reaccumulation"]["output_times"]
+    if ot != AUTO and not (isinstance(ot, list) and all(isinstance(t, NUM) and not isinstance(t, bool) and t > 0
+                                                        for t in ot)):
+        raise ConfigError(f"reaccumulation.output_times = {ot!r}: \"auto\" or a list of times > 0 (s)")
     for t in cfg["run"]["output_times"]:
         if not isinstance(t, NUM) or isinstance(t, bool) or not math.isfinite(t) or t < 0:
             raise ConfigError(f"run.output_times: {t!r} is not a time >= 0 (s)")
@@ -272,6 +315,26 @@ PRESETS = {
         "bodies": [{"name": "target", "material": "basalt", "radius": 500.0, "particles": 20000},
                    {"name": "projectile", "material": "basalt", "radius": 37.0}],
         "impact": {"target": "target", "projectile": "projectile", "speed": 5000.0, "angle": 45.0},
+        "reaccumulation": {"end_time": 86400.0},
+    },
+    "qstar-1km": {
+        "doc": "The seed's target and geometry with a d = 34.6 m projectile of 30 particles (at the target's "
+               "spacing it would be one): Q/Q*_D = 1.01 with the Benz & Asphaug 1999 basalt law (where the model "
+               "stands against the catastrophic threshold); the fragmentation phase ends by 2.5 s",
+        "run": {"name": "qstar-1km", "t_max": 2.5},
+        "bodies": [{"name": "target", "material": "basalt", "radius": 500.0, "particles": 20000},
+                   {"name": "projectile", "material": "basalt", "radius": 17.3, "particles": 30}],
+        "impact": {"target": "target", "projectile": "projectile", "speed": 5000.0, "angle": 45.0},
+        "reaccumulation": {"end_time": 86400.0},
+    },
+    "seed-100km": {
+        "doc": "The seed's D = 100 km comparison: Durda et al. (2007) run Basalt_5_45_1.0 (D = 100 km basalt "
+               "target, d = 46.4 km projectile, 5 km/s, 45 deg; Q/Q*_D = 7.2), self-gravity on (mesh)",
+        "run": {"name": "seed-100km"},
+        "physics": {"gravity": "mesh"},
+        "bodies": [{"name": "target", "material": "basalt", "radius": 50000.0, "particles": 20000},
+                   {"name": "projectile", "material": "basalt", "radius": 23210.0}],
+        "impact": {"target": "target", "projectile": "projectile", "speed": 5000.0, "angle": 45.0},
     },
 }
 
@@ -340,6 +403,8 @@ def to_text(raw: dict, title: str = "") -> str:
         out += ["", "[[bodies]]"] + _table_lines(b, BODY, True)
     if raw.get("impact"):
         out += ["", "[impact]"] + _table_lines(raw["impact"], IMPACT, False)
+    out += ["", "[reaccumulation]  # the N-body phase of `jaxsph impact` (times after the handoff)"]
+    out += _table_lines(raw.get("reaccumulation", {}), REACCUMULATION, False)
     return "\n".join(out) + "\n"
 
 

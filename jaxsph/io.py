@@ -31,6 +31,21 @@ impact runs add ``dt`` (mean step of the last segment, s) and
 ``cell_list_spec`` (JSON: the neighbour-list capacities, for exact resumes).
 Files are written to a temporary name in the same directory and renamed,
 so a killed run never leaves a truncated snapshot under the final name.
+
+Sphere snapshots (the N-body phase: ``NAME.handoff.h5``, ``NAME.nbody.NNNN.h5``),
+root attribute ``kind = "spheres"``, SI units, one row per body:
+
+    /x, /v              (N, 3)  m, m/s
+    /m                  (N,)    kg
+    /radius             (N,)    m
+    /spin               (N,3)   rad/s     angular velocity
+    /alive              (N,)    bool      False: merged into another body
+    /aside              (N,)    bool      set aside as escaping (drifts in a straight line)
+    /origin             (N,)    int       SPH particle (or handoff fragment) the body started as
+
+Attributes: ``time`` (s, the run's clock: the handoff time plus the N-body
+time), ``step``, ``code``, ``version``, ``config``, ``units``, ``kind``;
+a handoff file adds ``source`` (the SPH snapshot) and ``handoff`` (JSON).
 """
 
 from __future__ import annotations
@@ -49,9 +64,9 @@ from .state import ParticleState, make_state
 REQUIRED = ("x", "v", "m", "rho", "e", "sml", "material_type")
 
 
-def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",
-                   extra: dict | None = None, attrs: dict | None = None) -> str:
-    """Write ``state`` atomically to ``path``; ``extra`` maps dataset names to arrays."""
+def _atomic_h5(path: str, fill) -> str:
+    """Write an HDF5 file through ``fill(h5file)`` to a temporary name beside ``path``, then
+    rename it into place (a killed run never leaves a truncated file under the final name)."""
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
@@ -59,47 +74,57 @@ def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, 
     os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
-            def put(name, arr):
-                arr = np.asarray(arr)
-                if arr.ndim == 0:
-                    f.create_dataset(name, data=arr.reshape(1))
-                else:
-                    f.create_dataset(name, data=arr, compression="gzip", compression_opts=4)
-
-            put("time", np.array([t], np.float64))
-            put("x", state.x)
-            put("v", state.v)
-            put("m", state.m)
-            put("rho", state.rho)
-            put("e", state.u)
-            put("sml", state.h)
-            put("material_type", np.asarray(state.material, np.int32))
-            put("active", np.asarray(state.active))
-            if state.S is not None:
-                put("deviatoric_stress", np.asarray(state.S).reshape(state.n, 9))
-            if state.damage is not None:
-                put("DIM_root_of_damage_tensile", state.damage)
-            if state.n_flaws is not None:
-                put("maximum_number_of_flaws", np.asarray(state.n_flaws, np.int32))
-                put("number_of_activated_flaws", state.n_active)
-                put("flaw_log_rank", state.flaw_log_rank)
-            for k, v in (extra or {}).items():
-                put(k, v)
-            f.attrs["time"] = float(t)
-            f.attrs["step"] = int(step)
-            f.attrs["code"] = "jaxsph"
-            f.attrs["version"] = __version__
-            f.attrs["config"] = config
-            f.attrs["units"] = "SI"
-            f.attrs["sml_convention"] = "textbook h; kernel support 2h"
-            for k, v in (attrs or {}).items():
-                f.attrs[k] = v
+            fill(f)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",
+                   extra: dict | None = None, attrs: dict | None = None) -> str:
+    """Write ``state`` atomically to ``path``; ``extra`` maps dataset names to arrays."""
+
+    def fill(f):
+        def put(name, arr):
+            arr = np.asarray(arr)
+            if arr.ndim == 0:
+                f.create_dataset(name, data=arr.reshape(1))
+            else:
+                f.create_dataset(name, data=arr, compression="gzip", compression_opts=4)
+
+        put("time", np.array([t], np.float64))
+        put("x", state.x)
+        put("v", state.v)
+        put("m", state.m)
+        put("rho", state.rho)
+        put("e", state.u)
+        put("sml", state.h)
+        put("material_type", np.asarray(state.material, np.int32))
+        put("active", np.asarray(state.active))
+        if state.S is not None:
+            put("deviatoric_stress", np.asarray(state.S).reshape(state.n, 9))
+        if state.damage is not None:
+            put("DIM_root_of_damage_tensile", state.damage)
+        if state.n_flaws is not None:
+            put("maximum_number_of_flaws", np.asarray(state.n_flaws, np.int32))
+            put("number_of_activated_flaws", state.n_active)
+            put("flaw_log_rank", state.flaw_log_rank)
+        for k, v in (extra or {}).items():
+            put(k, v)
+        f.attrs["time"] = float(t)
+        f.attrs["step"] = int(step)
+        f.attrs["code"] = "jaxsph"
+        f.attrs["version"] = __version__
+        f.attrs["config"] = config
+        f.attrs["units"] = "SI"
+        f.attrs["sml_convention"] = "textbook h; kernel support 2h"
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+
+    return _atomic_h5(path, fill)
 
 
 def read_snapshot(path: str) -> tuple[ParticleState, dict]:
@@ -174,3 +199,40 @@ class SnapshotWriter:
         extra["number_of_interactions"] = np.asarray(nlist.count, np.int32)
         path = os.path.join(self.out_dir, f"{self.name}.{len(self.paths):04d}.h5")
         self.paths.append(write_snapshot(path, state, float(t), int(step), config=self.config, extra=extra))
+
+
+SPHERES_REQUIRED = ("x", "v", "m", "radius")
+
+
+def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", attrs: dict | None = None) -> str:
+    """Write a :class:`jaxsph.spheres.Spheres` atomically (schema in the module docstring)."""
+
+    def fill(f):
+        for name, a in (("x", s.x), ("v", s.v), ("m", s.m), ("radius", s.r), ("spin", s.w),
+                        ("alive", s.alive), ("aside", s.aside), ("origin", s.origin)):
+            f.create_dataset(name, data=np.asarray(a), compression="gzip", compression_opts=4)
+        f.attrs.update({"time": float(t), "step": int(step), "code": "jaxsph", "version": __version__,
+                        "config": config, "units": "SI", "kind": "spheres"})
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+
+    return _atomic_h5(path, fill)
+
+
+def read_spheres(path: str, dtype=None):
+    """Read a sphere snapshot: (Spheres, attrs).  Missing fields or bad values raise ValueError."""
+    from .spheres import make_spheres
+
+    with h5py.File(path, "r") as f:
+        missing = [k for k in SPHERES_REQUIRED if k not in f]
+        if missing:
+            raise ValueError(f"sphere snapshot {path}: missing datasets {missing} (need {list(SPHERES_REQUIRED)}; "
+                             f"has {sorted(f.keys())})")
+        get = lambda k, default=None: np.asarray(f[k][...]) if k in f else default
+        try:
+            s = make_spheres(get("x"), get("v"), get("m"), get("radius"), get("spin"), alive=get("alive"),
+                             aside=get("aside"), origin=get("origin"), dtype=dtype)
+        except ValueError as e:
+            raise ValueError(f"sphere snapshot {path}: {e}") from None
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return s, attrs

@@ -1,0 +1,116 @@
+"""SPH -> N-body handoff: the particles of a fragmentation snapshot become hard spheres.
+
+When: at the end of the fragmentation phase, which the run's own criterion
+decides (``run.end_time``; with "auto", once damage and the flow's kinetic
+energy have settled over two sound-crossing times -- Durda et al.'s "ejecta
+flow fields established with no further fragmentation" -- at the latest at
+``run.t_max``).  The handoff snapshot is written so the N-body phase can be
+rerun alone (``jaxsph reaccumulate``).
+
+How (OpenSPH's ``equal_volume``): each active particle becomes a sphere with its
+mass, position and velocity and the radius of its mass at the material's
+reference density, r = (3 m / (4 pi rho0))^(1/3); spins start at zero; the
+system is moved to its centre-of-mass frame.  Equal-volume spheres on a close-
+packed lattice overlap by about 10 %; overlapping pairs merge only if slow
+enough (see :mod:`jaxsph.collisions`), otherwise they pass through each other.
+
+Option ``keep_intact``: each intact fragment -- a friends-of-friends group of
+particles whose damage is below ``intact_damage`` (link |r| < h_i + h_j) --
+becomes one sphere with the fragment's mass, volume (sum of m/rho0), centre of
+mass, velocity and spin (its angular momentum over its inertia tensor's mean).
+Nothing is removed: vaporised particles stay (mass is conserved).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from . import fragments as fr
+from . import io
+from .spheres import Spheres, make_spheres, radius_from_mass
+
+NEEDED = ("x", "v", "m", "material_type")
+
+
+def spheres_from_arrays(arr: dict, rho0, *, keep_intact: bool = False, intact_damage: float = 0.5,
+                        link: float = 1.0, dtype=None) -> tuple[Spheres, dict]:
+    """Spheres from snapshot arrays (``io.read_arrays``); ``rho0`` per particle [kg/m^3]."""
+    missing = [k for k in NEEDED if k not in arr]
+    if keep_intact:
+        missing += [k for k in ("sml", "DIM_root_of_damage_tensile") if k not in arr]
+    if missing:
+        raise ValueError(f"handoff: the snapshot lacks {missing} (needs {list(NEEDED)}"
+                         f"{' and sml, DIM_root_of_damage_tensile for keep_intact' if keep_intact else ''})")
+    act = arr["active"].astype(bool) if "active" in arr else np.ones(len(arr["m"]), bool)
+    x = np.asarray(arr["x"], np.float64)[act]
+    v = np.asarray(arr["v"], np.float64)[act]
+    m = np.asarray(arr["m"], np.float64)[act]
+    rho0 = np.broadcast_to(np.asarray(rho0, np.float64), act.shape)[act]
+    if m.size == 0:
+        raise ValueError("handoff: the snapshot has no active particles")
+    bad = ~(m > 0) | ~np.isfinite(m)
+    if bad.any():
+        raise ValueError(f"handoff: particle masses must be > 0; {int(bad.sum())} are not (first: index "
+                         f"{int(np.flatnonzero(act)[np.argmax(bad)])}, m = {m[np.argmax(bad)]!r})")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
+        raise ValueError("handoff: non-finite positions or velocities in the snapshot")
+    M = m.sum()
+    X = (m[:, None] * x).sum(0) / M
+    V = (m[:, None] * v).sum(0) / M
+    x, v = x - X, v - V
+    origin = np.flatnonzero(act)
+    w = np.zeros_like(x)
+    vol = m / rho0
+    info = {"particles": int(act.sum()), "centre_of_mass_m": X.tolist(), "centre_of_mass_velocity_m_s": V.tolist(),
+            "radius": "equal volume at rho0", "keep_intact": bool(keep_intact)}
+    if keep_intact:
+        h = np.asarray(arr["sml"], np.float64)[act]
+        D = np.asarray(arr["DIM_root_of_damage_tensile"], np.float64)[act] ** 3
+        labels = fr.friends_of_friends(x, h, link=link, damage=D, damage_threshold=intact_damage)
+        frags = fr.properties(labels, x, v, m, rho0, D)
+        lab = frags.label
+        k = len(frags)
+        fvol = np.bincount(lab, vol, k)
+        first = np.full(k, len(m))
+        np.minimum.at(first, lab, np.arange(len(m)))
+        x, v, m, w = frags.position, frags.velocity, frags.mass, frags.spin
+        vol, origin = fvol, origin[first]
+        info.update({"intact_damage": intact_damage, "fragments": int(k),
+                     "multi_particle_fragments": int(np.sum(frags.particles > 1))})
+    r = radius_from_mass(m, m / vol)
+    info["bodies"] = int(len(m))
+    return make_spheres(x, v, m, r, w, origin=origin, dtype=dtype), info
+
+
+def from_snapshot(path: str, *, rho0=None, keep_intact: bool = False, intact_damage: float = 0.5,
+                  dtype=None) -> tuple[Spheres, dict]:
+    """Spheres from an SPH snapshot; ``rho0`` defaults to the materials of the snapshot's config."""
+    arr, attrs = io.read_arrays(path) if _has_sph_fields(path) else (None, None)
+    if arr is None:
+        raise ValueError(f"handoff: {path} is not an SPH snapshot with {list(NEEDED)}")
+    if rho0 is None:
+        if not attrs.get("config"):
+            raise ValueError(f"handoff: {path} has no config attribute; pass rho0 (kg/m^3)")
+        from .analysis import _reference_density
+
+        rho0 = _reference_density(arr["material_type"], attrs)
+    s, info = spheres_from_arrays(arr, rho0, keep_intact=keep_intact, intact_damage=intact_damage, dtype=dtype)
+    info.update({"source": str(path), "time_s": float(attrs.get("time", 0.0))})
+    return s, info
+
+
+def _has_sph_fields(path: str) -> bool:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        missing = [k for k in NEEDED if k not in f]
+    if missing:
+        raise ValueError(f"handoff: the snapshot {path} lacks {missing} (needs {list(NEEDED)})")
+    return True
+
+
+def write(path: str, s: Spheres, info: dict, t: float, config: str = "") -> str:
+    return io.write_spheres(path, s, t, 0, config=config, attrs={"source": info.get("source", ""),
+                                                                  "handoff": json.dumps(info)})

@@ -1,0 +1,369 @@
+"""The N-body phase (issue 5): tree gravity against the direct sum, the collision search,
+merging and bouncing conservation, the leapfrog's energy, a cold collapse, the handoff,
+the pipeline and its bad input."""
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import cli, collisions as col, config, gravity, handoff, io
+from jaxsph import reaccumulation as ra
+from jaxsph import spheres as sp
+from jaxsph import tree
+
+G = gravity.G_SI
+
+
+def _cluster(n, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 3))
+    x[: n // 10] *= 0.1       # a dense core
+    x[-10:] *= 30.0           # and far outliers (ejecta)
+    m = rng.uniform(0.5, 1.5, n)
+    return x, m
+
+
+# -- tree gravity -----------------------------------------------------------------------------
+
+def test_tree_matches_direct_sum_with_an_error_that_falls_with_theta():
+    """Barnes-Hut with quadrupoles against the exact sum at 1 500 clustered particles.
+
+    Tolerances: a quadrupole expansion accepted at r > b_max / theta errs by
+    O(theta^3) per node; measured RMS force errors are 3.7e-4 (theta = 0.3) and
+    2.8e-3 (0.5) on this cluster, so the bounds below leave ~40 % margin and the
+    ratio test (>= theta ratio^3 = 4.6) checks the order, not a tuned number."""
+    x, m = _cluster(1500)
+    act = np.ones(len(m), bool)
+    act[7] = False
+    x, m, h, act = jnp.asarray(x), jnp.asarray(m), jnp.full(len(m), 1e-4), jnp.asarray(act)
+    a0, p0 = gravity.DirectGravity(G=1.0).field(x, m, h, act)
+    errs = {}
+    for theta in (0.3, 0.5):
+        a, p = jax.jit(tree.TreeGravity(G=1.0, theta=theta).field)(x, m, h, act)
+        rel = (jnp.linalg.norm(a - a0, axis=1) / jnp.linalg.norm(a0, axis=1))[act]
+        errs[theta] = float(jnp.sqrt(jnp.mean(rel**2)))
+        assert float(jnp.max(jnp.abs(p - p0)[act] / jnp.abs(p0)[act])) < (3e-4 if theta == 0.3 else 2e-3)
+    assert errs[0.3] < 6e-4 and errs[0.5] < 4e-3, errs
+    assert errs[0.5] / errs[0.3] > 4.6, errs
+
+
+def test_tree_softening_matches_direct_for_overlapping_spheres():
+    """Pairs closer than their softening are summed directly with the same law."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.uniform(-1, 1, (400, 3)))
+    m = jnp.asarray(rng.uniform(1, 2, 400))
+    h = jnp.full(400, 0.2)  # every particle overlaps many others
+    act = jnp.ones(400, bool)
+    a0, p0 = gravity.DirectGravity(G=1.0).field(x, m, h, act)
+    a, p = tree.TreeGravity(G=1.0, theta=0.4).field(x, m, h, act)
+    assert float(jnp.max(jnp.linalg.norm(a - a0, axis=1) / jnp.linalg.norm(a0, axis=1))) < 2e-2
+    assert float(jnp.max(jnp.abs(p - p0) / jnp.abs(p0))) < 2e-3
+
+
+def test_contact_candidates_are_exactly_the_pairs_that_can_touch():
+    rng = np.random.default_rng(1)
+    n = 600
+    x = rng.uniform(-100, 100, (n, 3))
+    v = rng.normal(size=(n, 3)) * 2.0
+    v[:50] += 15.0  # a fast co-moving jet
+    r = rng.uniform(1.0, 4.0, n)
+    act = np.ones(n, bool)
+    act[3] = False
+    dt = 1.5
+    t = tree.build(jnp.asarray(x), jnp.asarray(np.where(act, 1.0, 0.0)), jnp.asarray(r), jnp.asarray(act))
+    mo = tree.motion(t, jnp.asarray(v), jnp.asarray(r))
+    idx, count, overflow = tree.contact_candidates(t, mo, dt, capacity=64)
+    assert not bool(overflow)
+    gap = (np.linalg.norm(x[:, None] - x[None], axis=-1) - np.linalg.norm(v[:, None] - v[None], axis=-1) * dt
+           - r[:, None] - r[None])
+    want = (gap < 0) & act[:, None] & act[None] & ~np.eye(n, dtype=bool)
+    idx = np.asarray(idx)
+    for i in range(n):
+        got = set(idx[i, : int(count[i])].tolist())
+        assert got == set(np.flatnonzero(want[i]).tolist()), i
+    assert np.asarray(count).sum() > n  # the test has pairs to find
+
+
+# -- collisions -------------------------------------------------------------------------------
+
+def _pairs_state():
+    x = np.array([[0, 0, 0], [30, 0, 0], [1000, 0, 0], [1030, 0, 5], [0, 2000, 0], [0, 2030, 0],
+                  [5000, 0, 0]], float)
+    v = np.array([[1, 0, 0], [-1, 0, 0], [2, 0.1, 0], [-1, 0, 0], [0, 1, 0.2], [0, -1, 0], [0, 0, 0]], float)
+    m = np.array([1e9, 2e9, 1e9, 1e9, 3e9, 1e9, 1e9])
+    w = np.random.default_rng(0).normal(size=(7, 3)) * 1e-3
+    return sp.make_spheres(x, v, m, np.full(7, 10.0), w)
+
+
+def test_simultaneous_mergers_conserve_mass_momentum_and_angular_momentum():
+    s = _pairs_state()
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(), dt_max=20.0)
+    c = ra.init(model, s)
+    c2 = ra.segment(model, c, 20.0, 100)
+    assert int(c2.merges) == 3
+    # the heavier body keeps the slot; the equal-mass pair keeps the lower index
+    assert np.asarray(c2.s.alive).tolist() == [False, True, True, False, True, False, True]
+    M0 = float(jnp.sum(s.m))
+    assert abs(float(jnp.sum(c2.s.m)) / M0 - 1) < 1e-15
+    pscale = float(jnp.sum(s.m[:, None] * jnp.abs(s.v)))
+    assert float(jnp.max(jnp.abs(sp.momentum(c2.s) - sp.momentum(s)))) < 1e-14 * pscale
+    L0 = sp.angular_momentum(s)
+    assert float(jnp.linalg.norm(sp.angular_momentum(c2.s) - L0) / jnp.linalg.norm(L0)) < 1e-12
+    # merged volume: r^3 summed
+    np.testing.assert_allclose(float(c2.s.r[1]), 10.0 * 2.0 ** (1 / 3), rtol=1e-12)
+
+
+def test_a_chain_of_contacts_merges_in_successive_passes():
+    """Three spheres in a row closing in: one pass merges a pair, the next the third."""
+    x = np.array([[0, 0, 0], [21, 0, 0], [42, 0, 0]], float)
+    v = np.array([[0.5, 0, 0], [0, 0, 0], [-0.5, 0, 0]])
+    s = sp.make_spheres(x, v, [1e9, 1.5e9, 1e9], [10.0, 10.0, 10.0])
+    rules = col.CollisionRules(passes=4)
+    cand = jnp.array([[1, 2], [0, 2], [0, 1]], jnp.int32)
+    s2, out = col.drift(s, cand, 10.0, rules)
+    assert int(out.merges) == 2 and int(jnp.sum(s2.alive)) == 1
+    np.testing.assert_allclose(float(jnp.sum(s2.m)), 3.5e9, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(sp.momentum(s2)), np.asarray(sp.momentum(s)), atol=1e-6)
+
+
+def test_bounce_restitution_and_conservation():
+    x = np.array([[0, 0, 0], [25, 3, 0]], float)
+    v = np.array([[1.0, 0.2, 0], [-1.0, 0, 0.1]])
+    s = sp.make_spheres(x, v, [2e9, 1e9], [10.0, 5.0], np.array([[0, 0, 1e-2], [1e-3, 0, 0]]))
+    rules = col.CollisionRules(mode="merge_or_bounce", merge_speed=0.0, restitution_normal=0.5,
+                               restitution_tangential=0.5)
+    cand = jnp.array([[1], [0]], jnp.int32)
+    s2, out = col.drift(s, cand, 20.0, rules)
+    assert int(out.bounces) == 1 and int(out.merges) == 0
+    # normal relative speed at contact reversed and halved
+    t_c = None
+    d0, u0 = x[1] - x[0], v[1] - v[0]
+    a, b, c = u0 @ u0, d0 @ u0, d0 @ d0 - 15.0**2
+    t_c = (-b - np.sqrt(b * b - a * c)) / a
+    n = d0 + u0 * t_c
+    n /= np.linalg.norm(n)
+    u1 = np.asarray(s2.v[1] - s2.v[0])
+    np.testing.assert_allclose(u1 @ n, -0.5 * (u0 @ n), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(sp.momentum(s2)), np.asarray(sp.momentum(s)), rtol=1e-13, atol=1e-3)
+    L0 = np.asarray(sp.angular_momentum(s))
+    np.testing.assert_allclose(np.asarray(sp.angular_momentum(s2)), L0, rtol=1e-12, atol=1e-12 * np.abs(L0).max())
+    assert float(sp.kinetic_energy(s2)) < float(sp.kinetic_energy(s))
+    assert float(out.dissipated) > 0
+
+
+def test_restitution_outside_unit_interval_is_refused():
+    with pytest.raises(ValueError, match="restitution_normal"):
+        col.CollisionRules(mode="merge_or_bounce", restitution_normal=1.5)
+    text = config.preset_text("seed-1km") + "\n"
+    text = text.replace("restitution_tangential = 1.0", "restitution_tangential = -0.1")
+    with pytest.raises(config.ConfigError, match=r"reaccumulation.restitution_tangential = -0.1"):
+        config.loads(text)
+
+
+def test_zero_or_negative_masses_and_radii_are_refused():
+    with pytest.raises(ValueError, match="'m' must be > 0.*body 1"):
+        sp.make_spheres(np.zeros((2, 3)), np.zeros((2, 3)), [1.0, 0.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="'r' must be > 0"):
+        sp.make_spheres(np.zeros((2, 3)), np.zeros((2, 3)), [1.0, 1.0], [1.0, -2.0])
+
+
+# -- integrator ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["direct", "tree"])
+def test_two_body_orbit_keeps_energy_over_100_orbits(kind):
+    """Eccentric (e = 0.5) orbit, 200 kick-drift-kick steps per period: |dE/E| < 1e-4."""
+    m1 = m2 = 1e12
+    a, e = 2000.0, 0.5
+    r_apo = a * (1 + e)
+    M = m1 + m2
+    v_apo = np.sqrt(G * M * (1 - e) / r_apo)
+    x = np.array([[-r_apo / 2, 0, 0], [r_apo / 2, 0, 0]])
+    v = np.array([[0, -v_apo / 2, 0], [0, v_apo / 2, 0]])
+    T = 2 * np.pi * np.sqrt(a**3 / (G * M))
+    grav = gravity.DirectGravity() if kind == "direct" else tree.TreeGravity()
+    model = ra.NBody(gravity=grav, rules=col.CollisionRules(), dt_max=T / 200, accel_factor=1.0)
+    c = ra.init(model, sp.make_spheres(x, v, [m1, m2], [5.0, 5.0]))
+    e0 = ra.energy(c)
+    c2 = ra.segment(model, c, 100 * T, 10**6)
+    e1 = ra.energy(c2)
+    E0, E1 = e0["kinetic"] + e0["potential"], e1["kinetic"] + e1["potential"]
+    assert int(c2.merges) == 0 and float(c2.t) == pytest.approx(100 * T, rel=1e-12)
+    assert abs(E1 / E0 - 1) < 1e-4
+
+
+def _cold_cloud(n=300, Rc=1000.0, rho_c=100.0):
+    """n cold basalt spheres uniformly in a ball: (spheres, total mass, radius, free-fall time)."""
+    rng = np.random.default_rng(1)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    x = u * Rc * rng.uniform(size=(n, 1)) ** (1 / 3)
+    M = rho_c * 4 / 3 * np.pi * Rc**3
+    m = np.full(n, M / n)
+    tff = np.sqrt(3 * np.pi / (32 * G * rho_c))
+    return sp.make_spheres(x, np.zeros((n, 3)), m, sp.radius_from_mass(m, 2700.0)), M, Rc, tff
+
+
+def test_cold_cloud_collapses_into_one_body():
+    """300 cold spheres in a uniform cloud (rho = 100 kg/m^3): after 2 free-fall times one
+    body holds the mass; mass and momentum are conserved to round-off.  (The energy
+    ledger of such a merger cascade is not checked: see reaccumulation's docstring.)"""
+    s, M, Rc, tff = _cold_cloud()
+    # the direct sum: its pair forces are equal and opposite, so momentum holds to round-off
+    # (the tree's are not: about 1e-4 of M v_circ here)
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(), dt_max=tff / 100)
+    res = ra.run(model, s, 2 * tff, outputs=[tff], energy_tolerance=10.0, log=lambda msg: None)
+    fb = ra.final_bodies(res)
+    assert fb["m"].max() / M > 0.99
+    assert abs(fb["m"].sum() / M - 1) < 1e-14
+    pscale = M * np.sqrt(G * M / Rc)
+    assert np.abs((fb["m"][:, None] * fb["v"]).sum(0)).max() < 1e-12 * pscale
+
+
+def test_elastic_bounces_keep_the_energy_of_a_collapsing_cloud():
+    """With eps_n = eps_t = 1 and no merging, collisions are conservative: the energy
+    error of the same collapse stays below 1e-3 (measured 8e-5) through the bounce."""
+    s, M, Rc, tff = _cold_cloud()
+    rules = col.CollisionRules(mode="merge_or_bounce", merge_speed=0.0, restitution_normal=1.0,
+                               restitution_tangential=1.0)
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=rules, dt_max=tff / 400, accel_factor=0.05)
+    res = ra.run(model, s, 1.2 * tff, outputs=[tff], energy_tolerance=1e-3, log=lambda msg: None)
+    assert res.history[-1]["bounces"] > 10
+    assert max(abs(h["energy_error"]) for h in res.history) < 1e-3
+
+
+def test_escapers_are_set_aside_and_stay_in_the_outputs():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(50, 3)) * 100.0
+    v = np.zeros((50, 3))
+    x[0] = [400.0, 0, 0]
+    v[0] = [50.0, 0, 0]  # far above the cluster's escape speed, receding
+    m = np.full(50, 1e10)
+    s = sp.make_spheres(x, v, m, np.full(50, 5.0))
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(), dt_max=5.0)
+    res = ra.run(model, s, 200.0, outputs=[20.0], aside_distance=300.0, log=lambda msg: None)
+    fb = ra.final_bodies(res)
+    k = int(np.flatnonzero(fb["origin"] == 0)[0])
+    assert fb["aside"][k]
+    assert fb["x"][k, 0] > 400.0 + 50.0 * 150  # it kept flying in the output
+    assert abs(fb["m"].sum() / m.sum() - 1) < 1e-15
+    assert all(abs(h["energy_error"]) < 1e-3 for h in res.history)
+
+
+# -- handoff and pipeline ----------------------------------------------------------------------
+
+def _write_sph(path, n=40, **over):
+    rng = np.random.default_rng(0)
+    arr = dict(x=rng.normal(size=(n, 3)) * 10, v=rng.normal(size=(n, 3)), m=np.full(n, 1e6),
+               material_type=np.zeros(n, np.int32), sml=np.full(n, 3.0),
+               DIM_root_of_damage_tensile=np.where(np.arange(n) < n // 2, 0.0, 1.0))
+    arr.update(over)
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for k, a in arr.items():
+            if a is not None:
+                f.create_dataset(k, data=a)
+    return arr
+
+
+def test_handoff_conserves_mass_and_momentum_and_checks_its_input(tmp_path):
+    p = str(tmp_path / "a.h5")
+    arr = _write_sph(p)
+    s, info = handoff.spheres_from_arrays(arr, 2700.0)
+    assert s.n == 40 and info["bodies"] == 40
+    np.testing.assert_allclose(float(jnp.sum(s.m)), arr["m"].sum(), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(sp.momentum(s)), 0.0, atol=1e-6 * 1e6)
+    np.testing.assert_allclose(np.asarray(s.r), (3 * 1e6 / (4 * np.pi * 2700.0)) ** (1 / 3), rtol=1e-12)
+    s2, info2 = handoff.spheres_from_arrays(arr, 2700.0, keep_intact=True, intact_damage=0.5)
+    assert s2.n < s.n and info2["multi_particle_fragments"] >= 1
+    np.testing.assert_allclose(float(jnp.sum(s2.m)), arr["m"].sum(), rtol=1e-14)
+    np.testing.assert_allclose(float(jnp.sum(s2.r**3)), float(jnp.sum(s.r**3)), rtol=1e-12)  # volume kept
+    bad = str(tmp_path / "b.h5")
+    _write_sph(bad, v=None)
+    with pytest.raises(ValueError, match=r"lacks \['v'\]"):
+        handoff.from_snapshot(bad, rho0=2700.0)
+    arr["m"][5] = -1.0
+    with pytest.raises(ValueError, match="masses must be > 0"):
+        handoff.spheres_from_arrays(arr, 2700.0)
+
+
+def test_sphere_snapshot_round_trip_and_missing_fields(tmp_path):
+    s = _pairs_state()
+    p = io.write_spheres(str(tmp_path / "s.h5"), s, 12.5, 3, config="x")
+    s2, attrs = io.read_spheres(p)
+    assert attrs["time"] == 12.5 and attrs["kind"] == "spheres"
+    for f in dataclasses.fields(s):
+        np.testing.assert_array_equal(np.asarray(getattr(s2, f.name)), np.asarray(getattr(s, f.name)))
+    import h5py
+
+    with h5py.File(p, "a") as f:
+        del f["radius"]
+    with pytest.raises(ValueError, match=r"missing datasets \['radius'\]"):
+        io.read_spheres(p)
+
+
+def test_energy_error_past_the_bound_warns_and_says_where():
+    s = _pairs_state()
+    s = dataclasses.replace(s, m=s.m * 1e8)  # strongly bound: a 20 s step is far too long
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(mode="merge_or_bounce",
+                     merge_speed=0.0, restitution_normal=1.0), dt_max=200.0, accel_factor=50.0)
+    with pytest.warns(RuntimeWarning, match=r"between t = 0 s and t = [0-9.e+]+ s \(steps \d+-\d+\)"):
+        ra.run(model, s, 4000.0, outputs=[1000.0], energy_tolerance=1e-6, log=lambda msg: None)
+
+
+SMALL_IMPACT = """
+[run]
+name = "tiny"
+end_time = 0.01
+output_interval = 0.005
+[physics]
+damage_limit = 0.0
+[[bodies]]
+name = "target"
+material = "basalt"
+radius = 500.0
+particles = 250
+[[bodies]]
+name = "projectile"
+material = "basalt"
+radius = 100.0
+[impact]
+speed = 5000.0
+angle = 30.0
+[reaccumulation]
+end_time = 200.0
+output_times = [50.0]
+"""
+
+
+def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    cfgp = tmp_path / "tiny.toml"
+    cfgp.write_text(SMALL_IMPACT)
+    assert cli.main(["impact", str(cfgp), "--out", out, "--quiet"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert 0 < res["M_LR_over_M_tot"] <= 1 and res["bodies"] >= 1
+    for f in ("tiny.handoff.h5", "tiny.nbody.0000.h5", "tiny.nbody.0001.h5", "nbody.csv", "bodies.csv",
+              "outcome.json", "sfd_final.png", "velocities_final.png", "remnant_law.png"):
+        assert os.path.exists(os.path.join(out, f)), f
+    h, attrs = io.read_spheres(os.path.join(out, "tiny.handoff.h5"))
+    fin, fattrs = io.read_spheres(os.path.join(out, "tiny.nbody.0001.h5"))
+    assert fattrs["time"] == pytest.approx(attrs["time"] + 200.0)
+    np.testing.assert_allclose(float(jnp.sum(fin.m)), float(jnp.sum(h.m)), rtol=1e-13)
+    assert "M_LR_ls2012" in json.load(open(os.path.join(out, "outcome.json")))
+    again = str(tmp_path / "again")
+    assert cli.main(["reaccumulate", os.path.join(out, "tiny.handoff.h5"), "--out", again, "--quiet"]) == 0
+    capsys.readouterr()
+    a = json.load(open(os.path.join(out, "outcome.json")))
+    b = json.load(open(os.path.join(again, "outcome.json")))
+    assert a["M_LR_over_M_tot"] == b["M_LR_over_M_tot"] and a["bodies"] == b["bodies"]
+    # bad input: a handoff file without the needed fields
+    bad = str(tmp_path / "bad.h5")
+    _write_sph(bad)
+    assert cli.main(["reaccumulate", bad, "--out", str(tmp_path / "x")]) == 2
+    assert "missing datasets ['radius']" in capsys.readouterr().err
