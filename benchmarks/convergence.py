@@ -60,11 +60,12 @@ def main(argv=None):
         out, info, D = _load(d)
         n = info["particles"]
         D_t = 2 * (info["bodies"][0]["radius"] or 0.0)
-        rows.append({"dir": d, "particles": n, "spacing_m": info["spacing_m"], "M_LR_over_M_tot": out["M_LR_over_M_tot"],
+        dx = info["spacing_m"]["target"] if isinstance(info["spacing_m"], dict) else info["spacing_m"]
+        rows.append({"dir": d, "particles": n, "spacing_m": dx, "M_LR_over_M_tot": out["M_LR_over_M_tot"],
                      "M_LF_over_M_tot": out["M_LF_over_M_tot"], "bodies": out["bodies"], "D_LR_m": out["D_LR_m"],
                      "handoff_time_s": out.get("handoff_time_s"), "M_LR_ls2012": out.get("M_LR_ls2012"),
                      "sph_wall_s": out.get("sph_wall_s"), "nbody_wall_s": out.get("nbody_wall_s"),
-                     "N_gt_2_spacings": int(np.sum(D > 2 * info["spacing_m"]))})
+                     "N_gt_2_spacings": int(np.sum(D > 2 * dx))})
         d_sorted = np.sort(D)[::-1]
         a1.loglog(d_sorted / D_t, np.arange(1, len(D) + 1), drawstyle="steps-post", label=f"N = {n}")
     a1.set(xlabel="D / D_target", ylabel="N(>D)", title="cumulative SFD after reaccumulation")

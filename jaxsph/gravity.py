@@ -26,7 +26,8 @@ the compiled step loop.
 For the fragmentation phase of km-sized bodies gravity is negligible
 (g = GM/R^2 = 3.8e-4 m/s^2 at the seed's target: 0.014 m/s over 36 s
 against fragment speeds of m/s to km/s), so impact presets switch it off by
-default; the N-body phase (issue 5) is where it matters.
+default; the N-body phase (:mod:`jaxsph.reaccumulation`, with the Barnes-Hut
+tree of :mod:`jaxsph.tree`) is where it matters.
 """
 
 from __future__ import annotations

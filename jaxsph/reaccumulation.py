@@ -24,8 +24,13 @@ initial value up to the integrator's error, where K includes spin, W = 1/2
 sum m phi over active bodies, E_dissipated is what collisions turned into
 heat, E_absorbed the jump of W at mergers (the merged pair's mutual energy,
 now the merged body's self-gravity, which W does not count, and the change of
-the neighbours' softened interaction with the new, larger body) and E_removed the energy (kinetic plus binding to the rest, W before minus W
-after) of bodies set aside.
+the neighbours' softened interaction with the new, larger body) and E_removed
+the energy (kinetic plus binding to the rest, W before minus W
+after) of bodies set aside.  Measured: |dE| ~ 1e-7 of the budget in the seed
+run; 8e-5 through a cold collapse with elastic bounces; up to 3.4e-2 through
+the merger cascade of the same collapse (the neighbour term covers each
+merger's collision candidates only, and the kick-drift-kick velocity at a
+contact is off by O(a dt)).
 
 Setting aside (between segments, host side): a body is set aside when it is
 unbound, 1/2 |v - V|^2 + phi > 0 (V the active bodies' centre-of-mass
@@ -98,8 +103,9 @@ def init(model: NBody, s: sp.Spheres, t: float = 0.0) -> Carry:
     acc, pot = field(model, s)
     z = jnp.int32(0)
     dtype = s.x.dtype
-    return Carry(s=s, acc=acc, pot=pot, t=jnp.asarray(t, dtype), step=z, dissipated=jnp.zeros((), dtype), absorbed=jnp.zeros((), dtype),
-                 merges=z, bounces=z, pending=z, overflow=jnp.array(False), dt=jnp.zeros((), dtype))
+    zero = jnp.zeros((), dtype)
+    return Carry(s=s, acc=acc, pot=pot, t=jnp.asarray(t, dtype), step=z, dissipated=zero, absorbed=zero,
+                 merges=z, bounces=z, pending=z, overflow=jnp.array(False), dt=zero)
 
 
 def step(model: NBody, c: Carry, t_end) -> Carry:
@@ -135,8 +141,9 @@ def step(model: NBody, c: Carry, t_end) -> Carry:
         s2 = dataclasses.replace(s2, v=v)
         landed = (dt == dt0) & (n_left == 1.0)
         return Carry(s=s2, acc=acc, pot=pot, t=jnp.where(landed, t_end, c.t + dt), step=c.step + 1,
-                     dissipated=c.dissipated + out.dissipated, absorbed=c.absorbed + out.absorbed, merges=c.merges + out.merges,
-                     bounces=c.bounces + out.bounces, pending=jnp.maximum(c.pending, out.pending),
+                     dissipated=c.dissipated + out.dissipated, absorbed=c.absorbed + out.absorbed,
+                     merges=c.merges + out.merges, bounces=c.bounces + out.bounces,
+                     pending=jnp.maximum(c.pending, out.pending),
                      overflow=jnp.array(False), dt=dt)
 
     return jax.lax.cond(ovf, lambda _: dataclasses.replace(c, overflow=jnp.array(True)), advance, None)
@@ -265,7 +272,8 @@ def run(model: NBody, s: sp.Spheres, t_end: float, *, t_start: float = 0.0, outp
                - e0["kinetic"] - e0["potential"]) / scale
         s_now = c.s
         live = np.asarray(s_now.alive)
-        return {"t": float(c.t), "step": int(c.step), "dt": float(c.dt), "active": int(np.sum(np.asarray(s_now.active))),
+        return {"t": float(c.t), "step": int(c.step), "dt": float(c.dt),
+                "active": int(np.sum(np.asarray(s_now.active))),
                 "aside": int(sum(int(np.asarray(o.alive).sum()) for _, o in escaped))
                 + int(np.sum(live & np.asarray(s_now.aside))),
                 "merges": int(c.merges), "bounces": int(c.bounces), "pending": int(c.pending),

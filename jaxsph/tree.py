@@ -5,8 +5,10 @@ Structure.  Particles are sorted along a Morton (Z-order) curve and cut into
 end).  Node ``(l, k)`` of a perfect binary tree over the buckets holds
 buckets ``k 2**(L-l) .. (k+1) 2**(L-l) - 1``; the Morton order keeps them
 spatially compact.  Every shape is static -- no data-dependent cell counts,
-so the build and the walks are jittable, ``vmap``-able and differentiable
-in the positions and masses -- and it is a bounding-volume hierarchy: each
+so the build and the walks are jittable and ``vmap``-able (forward-mode
+differentiable too; reverse mode does not pass the walk's ``while_loop``,
+use the direct sum where a gradient is needed) -- and it is a bounding-volume
+hierarchy: each
 node stores the mass, centre of mass c, second moment
 Q = sum m (x - c)(x - c)^T and the radius b_max of the sphere about c that
 holds its mass-carrying members, so a poorly shaped node (a Morton jump) is
