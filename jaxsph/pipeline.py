@@ -125,8 +125,9 @@ def sevecek2017():
 
 
 def outcome(bodies: dict, energetics_: dict | None, out_dir: str, *, t: float, plots: bool = True,
-            impact: dict | None = None, target_diameter: float | None = None) -> dict:
-    """Largest remnant, SFD and speeds of the final bodies; writes bodies.csv, outcome.json, figures."""
+            impact: dict | None = None, target_diameter: float | None = None, extra: dict | None = None) -> dict:
+    """Largest remnant, SFD and speeds of the final bodies; writes bodies.csv, figures and
+    outcome.json (with ``extra`` added)."""
     m, r, v = bodies["m"], bodies["r"], bodies["v"]
     order = np.argsort(-m, kind="stable")
     m, r, v, x = m[order], r[order], v[order], bodies["x"][order]
@@ -153,6 +154,7 @@ def outcome(bodies: dict, energetics_: dict | None, out_dir: str, *, t: float, p
     os.replace(tmp, os.path.join(out_dir, "bodies.csv"))
     if plots:
         _plots(out_dir, res, 2 * r, rel, m, impact, target_diameter)
+    res.update(extra or {})
     with open(os.path.join(out_dir, "outcome.json"), "w", encoding="utf-8") as f:
         json.dump(res, f, indent=2, default=float)
     return res
@@ -210,6 +212,11 @@ def _plots(out_dir, res, D, rel, m, impact, target_diameter):
         plt.close(fig)
 
 
+def _target_radius(p) -> float:
+    names = [b.name for b in p.bodies]
+    return (p.bodies[names.index(p.impact.target)] if p.impact else p.bodies[0]).equivalent_radius
+
+
 def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: bool = True) -> dict:
     """Fragmentation, handoff, reaccumulation and analysis of ``cfg`` into ``out_dir``."""
     from . import analysis
@@ -226,21 +233,15 @@ def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: 
     t0 = float(sph["t"])
     handoff.write(os.path.join(out_dir, f"{name}.handoff.h5"), s, hinfo, t0, text)
     p = runner.plan(cfg, text)
-    names = [b.name for b in p.bodies]
-    tgt = p.bodies[names.index(p.impact.target)] if p.impact else p.bodies[0]
-    R = tgt.equivalent_radius
+    R = _target_radius(p)
     res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, name, target_radius=R, progress=progress)
-    bodies = ra.final_bodies(res)
-    out = outcome(bodies, p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
-                  target_diameter=2 * R)
-    out.update({"handoff_time_s": t0, "handoff": hinfo, "sph_wall_s": t_sph, "nbody_wall_s": ninfo["wall_s"],
-                "nbody_steps": ninfo["steps"], "nbody_energy_error": ninfo["energy_error_final"],
-                "total_wall_s": time.perf_counter() - wall,
-                "fragmentation_phase": {k: frag_summary.get(k) for k in (
-                    "largest_remnant_fof_fraction", "bound_mass_fraction", "mass_fraction_above_v_esc")}})
-    with open(os.path.join(out_dir, "outcome.json"), "w", encoding="utf-8") as f:
-        json.dump(out, f, indent=2, default=float)
-    return out
+    extra = {"handoff_time_s": t0, "handoff": hinfo, "sph_wall_s": t_sph, "nbody_wall_s": ninfo["wall_s"],
+             "nbody_steps": ninfo["steps"], "nbody_energy_error": ninfo["energy_error_final"],
+             "total_wall_s": time.perf_counter() - wall,
+             "fragmentation_phase": {k: frag_summary.get(k) for k in (
+                 "largest_remnant_fof_fraction", "bound_mass_fraction", "mass_fraction_above_v_esc")}}
+    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
+                   target_diameter=2 * R, extra=extra)
 
 
 def reaccumulate_file(handoff_path: str, out_dir: str, cfg: dict | None = None, text: str | None = None, *,
@@ -267,14 +268,9 @@ def reaccumulate_file(handoff_path: str, out_dir: str, cfg: dict | None = None, 
         raise runner.RunError(f"output directory {out_dir!r} is not empty")
     os.makedirs(out_dir, exist_ok=True)
     p = runner.plan(cfg, text)
-    names = [b.name for b in p.bodies]
-    tgt = p.bodies[names.index(p.impact.target)] if p.impact else p.bodies[0]
+    R = _target_radius(p)
     t0 = float(attrs.get("time", 0.0))
-    res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg["run"]["name"], target_radius=tgt.equivalent_radius,
-                              progress=progress)
-    out = outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
-                  target_diameter=2 * tgt.equivalent_radius)
-    out.update({"nbody_wall_s": ninfo["wall_s"], "nbody_steps": ninfo["steps"], "source": handoff_path})
-    with open(os.path.join(out_dir, "outcome.json"), "w", encoding="utf-8") as f:
-        json.dump(out, f, indent=2, default=float)
-    return out
+    res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg["run"]["name"], target_radius=R, progress=progress)
+    extra = {"nbody_wall_s": ninfo["wall_s"], "nbody_steps": ninfo["steps"], "source": handoff_path}
+    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
+                   target_diameter=2 * R, extra=extra)
