@@ -11,6 +11,9 @@
     jaxsph run --resume DIR [CONFIG.toml]      continue a run from its last snapshot
     jaxsph preset seed-1km > my.toml           a preset as a complete, commented config
     jaxsph analyze DIR [--time T]              fragments.csv, summary.json and PNG figures
+    jaxsph calibrate CONFIG.toml --out DIR     fit parameters to reference observables (optax)
+    jaxsph calibrate --resume DIR              continue an interrupted calibration
+    jaxsph ensemble --preset seed-1km --particles 500 --angles 15,30,45,60 --end-time 0.1 --out DIR
     jaxsph materials            list the material library (SI units, sources)
     jaxsph --version
 """
@@ -227,6 +230,52 @@ def _analyze(args) -> int:
     return 0
 
 
+def _calibrate(args) -> int:
+    from . import calibrate, config
+
+    if args.resume:
+        cfg = calibrate.load(args.config)[0] if args.config else None
+        text = calibrate.load(args.config)[1] if args.config else None
+        res = calibrate.calibrate(cfg, text, args.resume, resume=True, progress=not args.quiet)
+    else:
+        if not (args.config and args.out):
+            raise config.ConfigError("give CONFIG.toml and --out DIR (or --resume DIR)")
+        cfg, text = calibrate.load(args.config)
+        res = calibrate.calibrate(cfg, text, args.out, progress=not args.quiet)
+    print(json.dumps({"out": args.out or args.resume, "stop": res["stop"], "iterations": res["iterations"],
+                      "best_loss": res["best_loss"], "parameters": res["params"], "truth": res["truth"],
+                      "files": "trajectory.csv, result.json, reference.csv, checkpoint.npz, loss.png, "
+                               "parameters.png, fit.png"}, indent=2, default=float))
+    return 0
+
+
+def _ensemble(args) -> int:
+    from . import config, ensemble
+
+    if not args.out:
+        raise config.ConfigError("give --out DIR")
+    cfg, text = _config_text(args)
+    angles = _floats(args.angles, "--angles")
+    speeds = _floats(args.speeds, "--speeds") if args.speeds else None
+    res = ensemble.sweep(cfg, args.out, angles=angles, speeds=speeds, end_time=args.end_time,
+                         devices=args.devices, progress=not args.quiet)
+    print(json.dumps({"out": args.out, "members": len(res["rows"]), "devices": res["devices"],
+                      "wall_s": res["wall_s"], "files": "ensemble.csv, ensemble.json, ensemble.png"}, indent=2))
+    return 0
+
+
+def _floats(text: str, flag: str) -> list[float]:
+    from . import config
+
+    try:
+        vals = [float(a) for a in text.split(",") if a.strip()]
+    except ValueError:
+        raise config.ConfigError(f"{flag} = {text!r}: give comma-separated numbers, e.g. 15,30,45") from None
+    if not vals:
+        raise config.ConfigError(f"{flag}: give at least one value")
+    return vals
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH for solid-body collisions.")
     ap.add_argument("--version", action="version", version=f"jaxsph {__version__}")
@@ -289,6 +338,27 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--no-plots", action="store_true", dest="no_plots")
     an.set_defaults(func=_analyze)
 
+    ca = sub.add_parser("calibrate", help="fit material/impact parameters to reference observables (optax)")
+    ca.add_argument("config", nargs="?", help="a calibration config (see calibration/*.toml)")
+    ca.add_argument("--out", help="output directory (trajectory, checkpoint, result, figures)")
+    ca.add_argument("--resume", metavar="DIR", help="continue an interrupted calibration from its checkpoint")
+    ca.add_argument("--quiet", action="store_true")
+    ca.set_defaults(func=_calibrate)
+
+    en = sub.add_parser("ensemble", help="a vmapped sweep of one impact over angles (and speeds), sharded over "
+                                         "devices; plots outcome versus angle")
+    en.add_argument("config", nargs="?", help="run config (TOML)")
+    en.add_argument("--preset", help="a built-in preset instead of a config")
+    en.add_argument("--particles", type=int, help="with --preset: target particle count")
+    en.add_argument("--angles", default="0,15,30,45,60,75", help="impact angles [deg], comma-separated")
+    en.add_argument("--speeds", help="impact speeds [m/s], comma-separated (default: the config's); the sweep "
+                                     "is every angle x speed")
+    en.add_argument("--end-time", type=float, required=True, help="simulated time of every member [s]")
+    en.add_argument("--devices", type=int, help="shard over this many devices (default: all)")
+    en.add_argument("--out", help="output directory")
+    en.add_argument("--quiet", action="store_true")
+    en.set_defaults(func=_ensemble)
+
     m = sub.add_parser("materials", help="list the material library")
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=_materials)
@@ -296,13 +366,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .calibrate import CalibrationError
     from .runner import RunError
     from .simulate import SimulationError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError, RunError, SimulationError) as exc:
+    except (ValueError, OSError, RunError, SimulationError, CalibrationError) as exc:
         print(f"jaxsph: error: {exc}", file=sys.stderr)
         return 2
 

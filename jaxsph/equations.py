@@ -244,6 +244,9 @@ class DensitySum(eqx.Module):
         return {"rho": bj["m"] * self.kernel.w(r, ai["h"])}
 
 
+RATE_FLOOR = 1e-50  # SI; rates below it never limit a step (see Hydro.time_step)
+
+
 @dataclasses.dataclass(frozen=True)
 class TimeStepCriteria:
     """dt = min over active particles of the enabled criteria (None disables one):
@@ -390,11 +393,17 @@ class Hydro(eqx.Module):
         sig = c + 1.2 * (alpha * c + beta * state.h * jnp.maximum(-divv, 0.0))
         dt = jnp.min(jnp.where(act, ts.courant * state.h / sig, big))
         if ts.acceleration is not None:
-            amag = jnp.sqrt(jnp.sum(deriv.v**2, axis=1))
-            dt_a = ts.acceleration * jnp.sqrt(state.h / jnp.maximum(amag, jnp.finfo(amag.dtype).tiny))
-            dt = jnp.minimum(dt, jnp.min(jnp.where(act, dt_a, big)))
+            a2 = jnp.sum(deriv.v**2, axis=1)
+            # A vanishing acceleration must not reach reverse mode: d(h/a)/da = -h/a^2 overflows
+            # for a tiny a, and inf x 0 (the cotangent of a particle that is not the minimum) is
+            # NaN.  Accelerations below RATE_FLOOR would allow steps of > 1e50 s: ignored.
+            pushed = act & (a2 > RATE_FLOOR**2)
+            amag = jnp.sqrt(jnp.where(pushed, a2, 1.0))
+            dt_a = ts.acceleration * jnp.sqrt(state.h / amag)
+            dt = jnp.minimum(dt, jnp.min(jnp.where(pushed, dt_a, big)))
         if ts.derivative is not None:
             for q, dq, qmin in ((state.rho, deriv.rho, ts.rho_min), (state.u, deriv.u, ts.u_min)):
-                lim = ts.derivative * (jnp.abs(q) + qmin) / jnp.maximum(jnp.abs(dq), jnp.finfo(q.dtype).tiny)
-                dt = jnp.minimum(dt, jnp.min(jnp.where(act, lim, big)))
+                changing = act & (jnp.abs(dq) > RATE_FLOOR)
+                lim = ts.derivative * (jnp.abs(q) + qmin) / jnp.where(changing, jnp.abs(dq), 1.0)
+                dt = jnp.minimum(dt, jnp.min(jnp.where(changing, lim, big)))
         return jnp.minimum(dt, ts.dt_max)

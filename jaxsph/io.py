@@ -64,23 +64,30 @@ from .state import ParticleState, make_state
 REQUIRED = ("x", "v", "m", "rho", "e", "sml", "material_type")
 
 
-def _atomic_h5(path: str, fill) -> str:
-    """Write an HDF5 file through ``fill(h5file)`` to a temporary name beside ``path``, then
+def atomic_write(path: str, write) -> str:
+    """Write a file through ``write(tmp_path)`` to a temporary name beside ``path``, then
     rename it into place (a killed run never leaves a truncated file under the final name)."""
     path = os.fspath(path)
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=d)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
     os.close(fd)
     try:
-        with h5py.File(tmp, "w") as f:
-            fill(f)
+        write(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _atomic_h5(path: str, fill) -> str:
+    def write(tmp):
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+
+    return atomic_write(path, write)
 
 
 def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 
 def pyplot():
-    """``matplotlib.pyplot`` with the Agg backend."""
+    """``matplotlib.pyplot`` with the Agg backend, unless a Jupyter kernel already chose its
+    inline backend (switching it would leave a notebook's own figures blank)."""
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "inline" not in matplotlib.get_backend():
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

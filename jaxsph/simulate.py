@@ -13,6 +13,7 @@ Python driver over output times; there is no Python loop per step.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Callable, Iterable
@@ -20,7 +21,6 @@ from typing import Callable, Iterable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import neighbors
 from .neighbors import CellListSpec, NeighborList
@@ -193,27 +193,72 @@ def simulate(model, stepper, state: ParticleState, t_end: float, *, t0: float = 
     return state, info
 
 
+def _crossing(state):
+    """min_i h_i / |v_i| [s] over active particles (smooth away from the minimiser)."""
+    v2 = jnp.sum(state.v * state.v, axis=1)
+    moving = state.active & (v2 > 0)
+    speed = jnp.sqrt(jnp.where(moving, v2, 1.0))
+    return jnp.min(jnp.where(moving, state.h / speed, jnp.inf))
+
+
 def integrate_steps(model, stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, n_steps: int,
-                    checkpoint: bool = True):
-    """``n_steps`` steps in a ``lax.scan`` (differentiable; remat per step).
+                    checkpoint: bool = True, chunk: int | None = None, dt_limit=math.inf, t_end=None,
+                    list_limit: float | None = None):
+    """``n_steps`` steps in a ``lax.scan`` (differentiable).  Returns (state, t, bad).
 
     The list is rebuilt inside the scan when stale, so results match
-    ``simulate`` step for step.  Returns (state, t, overflow flag).
+    ``simulate`` step for step; ``bad`` flags an overflow or a list gone
+    stale.  ``dt_limit`` caps every step (the model's criteria still apply).
+    With ``t_end`` the steps stop there (the last one lands on it; later
+    steps of the ``n_steps`` are no-ops), so ``n_steps`` is a capacity and the
+    time reached is exact unless the capacity ran out (``t < t_end``).
+    ``list_limit`` = f caps every step at f skin min_i(h_i / |v_i|): no
+    particle moves more than f of its list budget per step.  There is no
+    rejected step in a scan, so this (with the look-ahead rebuild) is what
+    keeps the list exact when one fast particle (a one-particle projectile)
+    would cross its skin within a single Courant step.
+
+    Memory of reverse mode: ``checkpoint`` alone stores the carry of every
+    step (linear in ``n_steps``); with ``chunk`` = c the steps run as
+    ceil(n / c) checkpointed chunks of c checkpointed steps, so the backward
+    pass holds n / c chunk carries plus the c step carries of the chunk it is
+    in, O(n / c + c) states, O(sqrt n) at c ~ sqrt n, for about one extra
+    forward pass of compute.  Padding steps beyond ``n_steps`` are no-ops.
     """
     carry0 = stepper.init(model, state, nlist)
+    dt_limit = jnp.asarray(dt_limit, state.x.dtype)
 
     def body(c, _):
-        state, nlist, carry, t, bad = c
-        stale = neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT
-        nlist = jax.lax.cond(stale, lambda: neighbors.build(spec, model.space, state.x, state.h, state.active),
-                             lambda: nlist)
-        new, carry, dt, _ = stepper.step(model, state, nlist, carry, jnp.asarray(np.inf, state.x.dtype))
-        bad = bad | nlist.overflow | (neighbors.staleness(nlist, model.space, new.x, new.h) > 1.0)
-        return (new, nlist, carry, t + dt, bad), None
+        state, nlist, carry, t, bad, k, dt_prev = c
+        # there is no rejected step here: rebuild when the list is mostly used up, or
+        # when the coming step (guessed as 1.5 x the last one) would leave it stale
+        guess = jnp.minimum(dt_limit, 1.5 * dt_prev)
+        stale = ((neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT)
+                 | (neighbors.staleness(nlist, model.space, state.x + guess * state.v, state.h) > 1.0))
+        nl = jax.lax.cond(stale, lambda: neighbors.build(spec, model.space, state.x, state.h, state.active),
+                          lambda: nlist)
+        limit = dt_limit if t_end is None else jnp.minimum(dt_limit, t_end - t)
+        if list_limit is not None:
+            limit = jnp.minimum(limit, list_limit * spec.skin_fraction * _crossing(state))
+        new, new_carry, dt, _ = stepper.step(model, state, nl, carry, limit)
+        new_bad = bad | nl.overflow | (neighbors.staleness(nl, model.space, new.x, new.h) > 1.0)
+        live = k < n_steps
+        if t_end is not None:
+            live = live & (t < t_end)
+            dt = jnp.where(dt >= t_end - t, t_end - t, dt)
+        out = _select(live, (new, nl, new_carry, t + dt, new_bad, dt), (state, nlist, carry, t, bad, dt_prev))
+        return (*out[:5], k + 1, out[5]), None
 
     if checkpoint:
         body = jax.checkpoint(body)
-    t0 = jnp.zeros((), state.x.dtype)
-    (state, nlist, _, t, bad), _ = jax.lax.scan(body, (state, nlist, carry0, t0, jnp.array(False)), None,
-                                                length=n_steps)
+    zero = jnp.zeros((), state.x.dtype)
+    c0 = (state, nlist, carry0, zero, jnp.array(False), jnp.int32(0), zero)
+    if chunk is None or chunk >= n_steps:
+        c, _ = jax.lax.scan(body, c0, None, length=n_steps)
+    else:
+        def run_chunk(c, _):
+            return jax.lax.scan(body, c, None, length=chunk)[0], None
+
+        c, _ = jax.lax.scan(jax.checkpoint(run_chunk), c0, None, length=-(-n_steps // chunk))
+    state, _, _, t, bad, _, _ = c
     return state, t, bad

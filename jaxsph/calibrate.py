@@ -1,0 +1,532 @@
+"""Fitting material and impact parameters to reference observables with optax.
+
+``jaxsph calibrate CONFIG.toml --out DIR`` (or :func:`calibrate`) reads a
+``[calibration]`` config (schema ``CALIBRATION`` / ``PARAMETER`` /
+``OBJECTIVE`` below, every key with its unit), freezes the impact as an
+``experiment.Experiment``, and minimises
+
+    L(theta) = sum_k w_k misfit_k(observe(run(p(theta))), reference)
+
+(``objectives.loss_terms``) over the chosen parameters.  theta is ln p for a
+parameter with ``log = true`` (the default for positive ones), p otherwise;
+bounds [lower, upper] are enforced by projection after every update.
+Optimisers: optax ``adam`` (learning rate in theta units, so 0.05 is a ~5 %
+step of a log parameter) or ``lbfgs`` (optax's L-BFGS with its zoom line
+search: several loss evaluations per iteration).
+
+The reference is either a file (``reference.csv``, schema in
+:data:`REFERENCE_COLUMNS`) or a twin: the same experiment at ``truth`` values,
+written to ``DIR/reference.csv`` and read back through the same reader.
+
+Outputs in DIR: ``config.toml``, ``reference.csv``, ``trajectory.csv`` (one row
+per iteration: loss, each term, each parameter, gradient norm, wall time),
+``checkpoint.npz`` (the last iterate and the optimiser state, written
+atomically, what ``--resume`` restarts from), ``result.json`` (the best
+iterate, i.e. the lowest loss, is the result; the last one is there too) and the figures
+``loss.png``, ``parameters.png``, ``fit.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import __version__
+from . import config as _config
+from .io import atomic_write
+from .config import ConfigError, Key, _check_table, _choice, _int_at_least, _positive
+from .experiment import PARAMETERS, Experiment, check_names, make_experiment
+from .objectives import TERMS, Observation, default_observation, loss_terms
+
+NUM = (int, float)
+
+CALIBRATION = {
+    "run": Key("seed-1km", "", "the impact: a preset name or a run-config path (relative to this file)", None, (str,)),
+    "particles": Key(0, "", "target particle count override (0 = the run config's)", None, (int,)),
+    "end_time": Key(0.1, "s", "length of the simulated impact behind every loss evaluation", _positive, NUM),
+    "optimizer": Key("adam", "", "\"adam\" or \"lbfgs\" (quasi-Newton with line search)", _choice("adam", "lbfgs")),
+    "iterations": Key(30, "", "optimiser iterations", _int_at_least(1), (int,)),
+    "learning_rate": Key(0.05, "theta", "adam step size in the optimisation variables (ln p for log parameters)",
+                         _positive, NUM),
+    "learning_rate_decay": Key(0.95, "", "adam: the step size is multiplied by this every iteration (Adam's "
+                               "normalised steps otherwise keep their size and drift past a flat minimum)",
+                               _positive, NUM),
+    "tolerance": Key(1e-10, "", "stop when the loss falls below this", _positive, NUM),
+    "width": Key(0.1, "ln strain", "smooth flaw-activation width (fracture.GradyKipp.width)", _positive, NUM),
+    "checkpoint_every": Key(1, "", "iterations between checkpoints", _int_at_least(1), (int,)),
+    "step_margin": Key(1.5, "", "step capacity of the scan over the steps an adaptive run needs at the config's, "
+                       "the start and the truth values (stiffer materials need more steps)", _positive, NUM),
+}
+PARAMETER = {
+    "start": Key(None, "SI", "starting value", None, NUM),
+    "lower": Key(None, "SI", "lower bound (default: none; > 0 for log parameters)", None, NUM),
+    "upper": Key(None, "SI", "upper bound (default: none)", None, NUM),
+    "log": Key(None, "", "optimise ln p (default: true for positive parameters)", None, (bool,)),
+}
+OBJECTIVE = {k: Key(1.0 if k != "largest_remnant" else 0.0, "", f"weight of the {k} misfit", None, NUM)
+             for k in TERMS}
+REFERENCE = {
+    "kind": Key("twin", "", "\"twin\" (generated at the truth values) or \"file\"", _choice("twin", "file")),
+    "truth": Key(None, "SI", "twin: parameter values that generate the reference", None, (dict,)),
+    "file": Key(None, "", "file: path of a reference.csv (relative to this file)", None, (str,)),
+}
+# reference.csv: one row per bin; lower/upper are the bin in the unit named per observable
+REFERENCE_COLUMNS = ("observable", "lower", "upper", "unit", "value")
+REFERENCE_UNITS = {"largest_remnant": "1", "sfd": "m", "speeds": "m/s", "damage": "1"}
+
+
+class CalibrationError(RuntimeError):
+    """The fit cannot go on (non-finite loss or gradient, bad reference)."""
+
+
+# -- config ---------------------------------------------------------------------------------------
+
+def load(path: str) -> tuple[dict, str]:
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    return loads(text, os.path.dirname(os.path.abspath(path))), text
+
+
+def loads(text: str, base_dir: str = ".") -> dict:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"calibration config is not valid TOML: {e}") from None
+    if set(raw) != {"calibration"}:
+        raise ConfigError(f"a calibration config has one [calibration] table; got sections {sorted(raw)}")
+    raw = dict(raw["calibration"])
+    params_raw = raw.pop("parameters", None)
+    obj_raw = raw.pop("objective", {})
+    ref_raw = raw.pop("reference", {})
+    cfg = _check_table(raw, CALIBRATION, "calibration")
+    cfg["base_dir"] = base_dir
+    if not isinstance(params_raw, dict) or not params_raw:
+        raise ConfigError("calibration.parameters: give at least one [calibration.parameters.NAME] table; "
+                          f"names: {sorted(PARAMETERS)}")
+    try:
+        check_names(params_raw)
+    except ValueError as e:
+        raise ConfigError(f"calibration.parameters: {e}") from None
+    cfg["parameters"] = {}
+    for name, t in params_raw.items():
+        where = f"calibration.parameters.{name}"
+        p = _check_table(t, PARAMETER, where, required=("start",))
+        positive = PARAMETERS[name][3]
+        p["log"] = positive if p["log"] is None else p["log"]
+        if p["log"] and not positive:
+            raise ConfigError(f"{where}.log = true: {name} may be <= 0, it cannot be optimised in log space")
+        lo, hi, x0 = p["lower"], p["upper"], p["start"]
+        if positive and not x0 > 0:
+            raise ConfigError(f"{where}.start = {x0!r}: must be > 0 ({PARAMETERS[name][2]})")
+        if p["log"] and lo is not None and not lo > 0:
+            raise ConfigError(f"{where}.lower = {lo!r}: a log parameter needs lower > 0")
+        if lo is not None and hi is not None and not lo < hi:
+            raise ConfigError(f"{where}: lower = {lo!r} must be below upper = {hi!r}")
+        if (lo is not None and x0 < lo) or (hi is not None and x0 > hi):
+            raise ConfigError(f"{where}: the bounds [{lo}, {hi}] exclude start = {x0!r}")
+        cfg["parameters"][name] = p
+    cfg["objective"] = _check_table(obj_raw, OBJECTIVE, "calibration.objective")
+    if not any(w > 0 for w in cfg["objective"].values()):
+        raise ConfigError("calibration.objective: every weight is 0; give at least one positive weight")
+    ref = _check_table(ref_raw, REFERENCE, "calibration.reference")
+    if ref["kind"] == "twin":
+        if not ref["truth"]:
+            raise ConfigError("calibration.reference.truth: a twin experiment needs the true parameter values")
+        try:
+            check_names(ref["truth"])
+        except ValueError as e:
+            raise ConfigError(f"calibration.reference.truth: {e}") from None
+    elif not ref["file"]:
+        raise ConfigError("calibration.reference.file: kind = \"file\" needs the path of a reference.csv")
+    cfg["reference"] = ref
+    return cfg
+
+
+def run_config(cfg: dict) -> dict:
+    """The validated run config of the impact behind a calibration."""
+    run = cfg["run"]
+    if run in _config.PRESETS:
+        raw = _config.preset(run)
+    else:
+        path = run if os.path.isabs(run) else os.path.join(cfg["base_dir"], run)
+        if not os.path.exists(path):
+            raise ConfigError(f"calibration.run = {run!r}: neither a preset ({sorted(_config.PRESETS)}) nor a file")
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    if cfg["particles"]:
+        raw["bodies"][0]["particles"] = int(cfg["particles"])
+    return _config.validate(raw)
+
+
+# -- reference files ------------------------------------------------------------------------------
+
+def write_reference(path: str, obs: Observation, values: dict) -> None:
+    rows = [("largest_remnant", "", "", "1", float(values["largest_remnant"]))]
+    rows += [("sfd", float(d), "", "m", float(n)) for d, n in zip(obs.sfd_diameters, values["sfd"])]
+    for k, edges in (("speeds", obs.speed_edges), ("damage", obs.damage_edges)):
+        rows += [(k, float(a), float(b), REFERENCE_UNITS[k], float(h))
+                 for a, b, h in zip(edges[:-1], edges[1:], values[k])]
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(REFERENCE_COLUMNS)
+        w.writerows(rows)
+
+
+def read_reference(path: str, dtype=jnp.float64) -> tuple[Observation, dict]:
+    """(bins, reference values) from a reference.csv; every problem names the row and column."""
+    if not os.path.exists(path):
+        raise CalibrationError(f"reference file {path!r} does not exist")
+    with open(path, newline="", encoding="utf-8") as f:
+        rd = csv.DictReader(f)
+        cols = tuple(rd.fieldnames or ())
+        if cols != REFERENCE_COLUMNS:
+            raise CalibrationError(f"{path}: columns {list(cols)}; expected exactly {list(REFERENCE_COLUMNS)} "
+                                   f"(units: {REFERENCE_UNITS})")
+        rows = list(rd)
+    got: dict[str, list] = {k: [] for k in REFERENCE_UNITS}
+    for n, r in enumerate(rows, start=2):
+        k = r["observable"]
+        if k not in REFERENCE_UNITS:
+            raise CalibrationError(f"{path}:{n}: observable {k!r} is unknown; known: {sorted(REFERENCE_UNITS)}")
+        if r["unit"] != REFERENCE_UNITS[k]:
+            raise CalibrationError(f"{path}:{n}: {k} is given in {r['unit']!r}; it must be in "
+                                   f"{REFERENCE_UNITS[k]!r} (SI)")
+        try:
+            lo = float(r["lower"]) if r["lower"] else None
+            hi = float(r["upper"]) if r["upper"] else None
+            val = float(r["value"])
+        except ValueError:
+            raise CalibrationError(f"{path}:{n}: lower/upper/value must be numbers, got {r}") from None
+        if not math.isfinite(val) or val < 0:
+            raise CalibrationError(f"{path}:{n}: value = {val!r} must be finite and >= 0")
+        if k == "largest_remnant" and val > 1:
+            raise CalibrationError(f"{path}:{n}: largest_remnant = {val!r} is a mass fraction in [0, 1]")
+        if k in ("sfd", "speeds") and (lo is None or lo <= 0):
+            raise CalibrationError(f"{path}:{n}: {k} needs lower > 0 ({REFERENCE_UNITS[k]})")
+        if k in ("speeds", "damage") and (hi is None or not hi > lo):
+            raise CalibrationError(f"{path}:{n}: {k} needs upper > lower")
+        got[k].append((lo, hi, val))
+    ref: dict = {}
+    defaults = default_observation(1.0, dtype)
+    bins = {}
+    if got["largest_remnant"]:
+        ref["largest_remnant"] = jnp.asarray(got["largest_remnant"][0][2], dtype)
+    if got["sfd"]:
+        bins["sfd_diameters"] = jnp.asarray([r[0] for r in got["sfd"]], dtype)
+        ref["sfd"] = jnp.asarray([r[2] for r in got["sfd"]], dtype)
+    for k, field in (("speeds", "speed_edges"), ("damage", "damage_edges")):
+        if got[k]:
+            lo = [r[0] for r in got[k]]
+            hi = [r[1] for r in got[k]]
+            if any(abs(a - b) > 1e-12 * max(abs(a), 1.0) for a, b in zip(lo[1:], hi[:-1])):
+                raise CalibrationError(f"{path}: the {k} bins must be contiguous (each lower = previous upper)")
+            bins[field] = jnp.asarray(lo + [hi[-1]], dtype)
+            ref[k] = jnp.asarray([r[2] for r in got[k]], dtype)
+    if not ref:
+        raise CalibrationError(f"{path}: no reference rows")
+    obs = Observation(sfd_diameters=bins.get("sfd_diameters", defaults.sfd_diameters),
+                      speed_edges=bins.get("speed_edges", defaults.speed_edges),
+                      damage_edges=bins.get("damage_edges", defaults.damage_edges))
+    return obs, ref
+
+
+# -- the objective --------------------------------------------------------------------------------
+
+class Transform(eqx.Module):
+    """theta <-> p for the chosen parameters (ordered as ``names``)."""
+
+    names: tuple = eqx.field(static=True)
+    log: tuple = eqx.field(static=True)
+    lower: jax.Array
+    upper: jax.Array
+
+    def to_params(self, theta) -> dict:
+        return {n: (jnp.exp(theta[i]) if lg else theta[i]) for i, (n, lg) in enumerate(zip(self.names, self.log))}
+
+    def to_theta(self, values: dict):
+        # strongly typed like the bounds: a weakly typed start would compile the loss twice
+        dt = self.lower.dtype
+        return jnp.stack([jnp.log(jnp.asarray(values[n], dt)) if lg else jnp.asarray(values[n], dt)
+                          for n, lg in zip(self.names, self.log)])
+
+    def project(self, theta):
+        return jnp.clip(theta, self.lower, self.upper)
+
+
+def make_transform(params: dict, dtype=jnp.float64) -> Transform:
+    names = tuple(params)
+    log = tuple(bool(params[n]["log"]) for n in names)
+
+    def bound(n, key, default):
+        v = params[n][key]
+        if v is None:
+            return default
+        return math.log(v) if params[n]["log"] else float(v)
+
+    lower = jnp.asarray([bound(n, "lower", -jnp.inf) for n in names], dtype)
+    upper = jnp.asarray([bound(n, "upper", jnp.inf) for n in names], dtype)
+    return Transform(names, log, lower, upper)
+
+
+def make_loss(exp: Experiment, obs: Observation, ref: dict, weights: dict, tf: Transform):
+    """theta -> (loss, aux) with aux = (terms, observables, diagnostics)."""
+    active = {k: w for k, w in weights.items() if w > 0 and k in ref}
+    if not active:
+        raise CalibrationError(f"no objective term has both a positive weight and reference data "
+                               f"(weights {weights}, reference has {sorted(ref)})")
+
+    def loss(theta):
+        state, diag = exp.run(tf.to_params(theta))
+        pred = exp.observe(state, obs)
+        terms = loss_terms(pred, {k: ref[k] for k in active})
+        total = sum(active[k] * terms[k] for k in active)
+        return total, (terms, pred, diag)
+
+    return loss
+
+
+# -- the driver -----------------------------------------------------------------------------------
+
+def _save_checkpoint(path, it, theta, opt_state, best):
+    leaves = jax.tree_util.tree_leaves(opt_state)
+    arrays = {f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)}
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, iteration=it, theta=np.asarray(theta), best=np.asarray(best), **arrays)
+
+    atomic_write(path, write)
+
+
+def _load_checkpoint(path, opt_state_template):
+    with np.load(path) as z:
+        treedef = jax.tree_util.tree_structure(opt_state_template)
+        n = treedef.num_leaves
+        leaves = [jnp.asarray(z[f"leaf{i}"]) for i in range(n)]
+        return int(z["iteration"]), jnp.asarray(z["theta"]), jax.tree_util.tree_unflatten(treedef, leaves), \
+            jnp.asarray(z["best"])
+
+
+def _optimizer(cfg):
+    if cfg["optimizer"] == "adam":
+        return optax.adam(optax.exponential_decay(cfg["learning_rate"], 1, cfg["learning_rate_decay"]))
+    return optax.lbfgs()
+
+
+def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
+    """Run the fit of a validated calibration config into ``out_dir`` (module docstring)."""
+    log_path = os.path.join(out_dir, "calibrate.log")
+    if resume:
+        if not os.path.exists(os.path.join(out_dir, "checkpoint.npz")):
+            raise CalibrationError(f"--resume {out_dir!r}: no checkpoint.npz there to resume from")
+        with open(os.path.join(out_dir, "config.toml"), encoding="utf-8") as f:
+            stored = f.read()
+        if text is not None and text != stored:
+            raise CalibrationError(f"--resume {out_dir!r}: the given config differs from the stored config.toml")
+        text = stored
+        cfg = loads(text, cfg["base_dir"] if cfg else ".")
+    elif os.path.exists(os.path.join(out_dir, "trajectory.csv")):
+        raise CalibrationError(f"{out_dir!r} already holds a calibration; use --resume or another --out")
+    os.makedirs(out_dir, exist_ok=True)
+    logf = open(log_path, "a", encoding="utf-8")
+
+    def log(msg):
+        print(msg, file=logf, flush=True)
+        if progress:
+            print(msg, file=sys.stderr, flush=True)
+
+    try:
+        jax.config.update("jax_enable_x64", True)
+        if not resume:
+            with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
+                f.write(text)
+        rcfg = run_config(cfg)
+        log(f"jaxsph {__version__} calibrate: {cfg['optimizer']}, {cfg['iterations']} iterations, parameters "
+            f"{list(cfg['parameters'])}, impact {cfg['run']!r} to t = {cfg['end_time']:g} s")
+        check = [{n: p["start"] for n, p in cfg["parameters"].items()}]
+        if cfg["reference"]["kind"] == "twin":
+            check.append(dict(cfg["reference"]["truth"]))
+        exp = make_experiment(rcfg, end_time=cfg["end_time"], width=cfg["width"], margin=cfg["step_margin"],
+                              check=check, log=log)
+        ref_path = os.path.join(out_dir, "reference.csv")
+        ref_cfg = cfg["reference"]
+        if ref_cfg["kind"] == "twin" and not (resume and os.path.exists(ref_path)):
+            obs0 = default_observation(exp.target_radius)
+            truth = {k: jnp.asarray(float(v)) for k, v in ref_cfg["truth"].items()}
+            s_true, diag = eqx.filter_jit(Experiment.run)(exp, truth)
+            if bool(diag["bad"]) or bool(diag["shortened"]):
+                raise CalibrationError(f"the twin reference run at {ref_cfg['truth']} did not complete "
+                                       f"(neighbour overflow or step capacity); {diag}")
+            write_reference(ref_path, obs0, eqx.filter_jit(Experiment.observe)(exp, s_true, obs0))
+            log(f"twin reference at {ref_cfg['truth']} written to {ref_path}")
+        elif ref_cfg["kind"] == "file" and not resume:
+            src = ref_cfg["file"]
+            src = src if os.path.isabs(src) else os.path.join(cfg["base_dir"], src)
+            read_reference(src)  # validate before copying
+            with open(src, encoding="utf-8") as f, open(ref_path, "w", encoding="utf-8") as g:
+                g.write(f.read())
+        obs, ref = read_reference(ref_path)
+        tf = make_transform(cfg["parameters"])
+        loss = make_loss(exp, obs, ref, cfg["objective"], tf)
+        value_and_grad = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
+        opt = _optimizer(cfg)
+        theta = tf.to_theta({n: jnp.asarray(float(p["start"])) for n, p in cfg["parameters"].items()})
+        opt_state = opt.init(theta)
+        it0 = 0
+        best = jnp.asarray(jnp.inf)
+        traj_path = os.path.join(out_dir, "trajectory.csv")
+        ckpt = os.path.join(out_dir, "checkpoint.npz")
+        if resume:
+            it0, theta, opt_state, best = _load_checkpoint(ckpt, opt_state)
+            rows = _read_rows(traj_path)[:it0]
+            log(f"resuming at iteration {it0} from {ckpt}")
+        else:
+            rows = []
+        scalar_loss = lambda th: loss(th)[0]
+        if cfg["optimizer"] == "adam":
+            update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th))
+        else:
+            # one compiled update: the zoom line search calls the loss (and its gradient) inside
+            update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g,
+                                                                    value_fn=scalar_loss))
+        wall0 = time.perf_counter()
+        stop = "iterations"
+        for it in range(it0, cfg["iterations"]):
+            (val, (terms, pred, diag)), grad = value_and_grad(theta)
+            params = tf.to_params(theta)
+            if bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"]):
+                raise CalibrationError(f"iteration {it}: the impact run at {_fmt(params)} did not complete "
+                                       f"(neighbour capacity or step capacity exceeded): the parameters left the "
+                                       f"range the experiment was sized for")
+            if not (bool(jnp.isfinite(val)) and bool(jnp.all(jnp.isfinite(grad)))):
+                raise CalibrationError(f"iteration {it}: non-finite loss {float(val)!r} or gradient "
+                                       f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last good iterate is in "
+                                       f"{ckpt}")
+            row = {"iteration": it, "loss": float(val), **{f"term_{k}": float(v) for k, v in terms.items()},
+                   **{n: float(v) for n, v in params.items()}, "grad_norm": float(jnp.linalg.norm(grad)),
+                   "wall_s": time.perf_counter() - wall0}
+            rows.append(row)
+            _write_rows(traj_path, rows)
+            log(f"  iter {it:4d}  loss {float(val):.4e}  {_fmt(params)}  |grad| {row['grad_norm']:.3e}  "
+                f"wall {row['wall_s']:.1f} s")
+            best = jnp.minimum(best, val)
+            if float(val) < cfg["tolerance"]:
+                stop = f"loss below tolerance {cfg['tolerance']:g}"
+                _save_checkpoint(ckpt, it, theta, opt_state, best)
+                break
+            updates, opt_state = update(grad, opt_state, theta, val)
+            new = tf.project(optax.apply_updates(theta, updates))
+            if not bool(jnp.all(jnp.isfinite(new))):
+                raise CalibrationError(f"iteration {it}: the optimiser produced a non-finite step "
+                                       f"{np.asarray(updates).tolist()}; the last good iterate is in {ckpt}")
+            theta = new
+            if (it + 1) % cfg["checkpoint_every"] == 0:
+                _save_checkpoint(ckpt, it + 1, theta, opt_state, best)
+        best_row = min(rows, key=lambda r: r["loss"])
+        result = {"version": __version__, "stop": stop, "iterations": len(rows),
+                  "final": rows[-1], "best": best_row, "best_loss": best_row["loss"],
+                  "truth": cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None,
+                  "experiment": {"particles": int(exp.state.n), "steps": exp.n_steps, "end_time_s": exp.end_time},
+                  "params": {n: best_row[n] for n in tf.names}}
+        with open(os.path.join(out_dir, "result.json"), "w", encoding="utf-8") as f:
+            json.dump(result, f, indent=2)
+        _plots(out_dir, rows, cfg, exp, obs, ref, tf, tf.to_theta({n: jnp.asarray(v)
+                                                                    for n, v in result["params"].items()}))
+        log(f"done: {stop}; best (iteration {best_row['iteration']}, loss {best_row['loss']:.4e}) "
+            f"{_fmt(result['params'])}")
+        return result
+    finally:
+        logf.close()
+
+
+def _fmt(params: dict) -> str:
+    return ", ".join(f"{k} = {float(v):.5g}" for k, v in params.items())
+
+
+def _write_rows(path, rows):
+    keys = list(rows[0])
+
+    def write(tmp):
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, keys)
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(path, write)
+
+
+def _read_rows(path):
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: (int(v) if k == "iteration" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta):
+    from .plotting import pyplot
+
+    plt = pyplot()
+    it = [r["iteration"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.semilogy(it, [r["loss"] for r in rows], "k-", label="total")
+    for k in TERMS:
+        if f"term_{k}" in rows[0]:
+            ax.semilogy(it, [r[f"term_{k}"] for r in rows], "--", label=k)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "loss.png"), dpi=120)
+    plt.close(fig)
+    truth = cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None
+    names = tf.names
+    fig, axes = plt.subplots(len(names), 1, figsize=(5, 2.2 * len(names)), squeeze=False)
+    for ax, n in zip(axes[:, 0], names):
+        ax.plot(it, [r[n] for r in rows], "b.-")
+        if truth and n in truth:
+            ax.axhline(float(truth[n]), color="r", ls="--", label="truth")
+            ax.legend(fontsize=7)
+        ax.set_ylabel(f"{n} [{PARAMETERS[n][2] or '-'}]")
+    axes[-1, 0].set_xlabel("iteration")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "parameters.png"), dpi=120)
+    plt.close(fig)
+    s, _ = eqx.filter_jit(Experiment.run)(exp, tf.to_params(theta))
+    pred = eqx.filter_jit(Experiment.observe)(exp, s, obs)
+    keys = [k for k in ("sfd", "speeds", "damage") if k in ref]
+    fig, axes = plt.subplots(1, max(len(keys), 1), figsize=(4 * max(len(keys), 1), 3.2), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        if k == "sfd":
+            x = np.asarray(obs.sfd_diameters)
+            ax.loglog(x, np.asarray(ref[k]) + 1e-3, "ko", label="reference")
+            ax.loglog(x, np.asarray(pred[k]) + 1e-3, "b-", label="fit")
+            ax.set_xlabel("D [m]")
+            ax.set_ylabel("N(>D) (+1e-3)")
+        else:
+            e = np.asarray(obs.speed_edges if k == "speeds" else obs.damage_edges)
+            c = 0.5 * (e[:-1] + e[1:]) if k == "damage" else np.sqrt(e[:-1] * e[1:])
+            ax.plot(c, np.asarray(ref[k]), "ko", label="reference")
+            ax.plot(c, np.asarray(pred[k]), "b-", label="fit")
+            if k == "speeds":
+                ax.set_xscale("log")
+            ax.set_xlabel("speed [m/s]" if k == "speeds" else "damage D")
+            ax.set_ylabel("mass fraction")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fit.png"), dpi=120)
+    plt.close(fig)
+
+
+__all__ = ["calibrate", "load", "loads", "read_reference", "write_reference", "make_loss", "make_transform",
+           "CalibrationError", "Transform", "REFERENCE_COLUMNS", "REFERENCE_UNITS", "run_config"]

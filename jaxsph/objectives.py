@@ -1,0 +1,251 @@
+"""Smooth observables of an SPH state and the losses built from them.
+
+Every function here is jittable and vmappable; the ones marked *smooth* are
+differentiable with respect to positions, velocities and damage, so gradients
+reach the material and impact parameters through ``experiment.Experiment``.
+Each smooth observable has a discrete counterpart in ``fragments`` /
+``analysis``; the relaxation and what carries the gradient are stated per
+function.
+
+Fragments are discrete: :func:`fragment_labels` (friends of friends by label
+propagation over the neighbour list, as ``fragments.friends_of_friends``)
+returns integer labels, a piecewise-constant function of the state with no
+derivative.  The smooth SFD therefore differentiates *within* a fixed
+partition: through each particle's smooth intact weight (its damage) and
+through the smooth bin counts of the fragment sizes.  A change of the
+partition itself (two fragments separating) is a jump the gradient does not
+see; the tests check gradients at fixed labels and that the labels did not
+change across the finite-difference stencil.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .gravity import G_SI
+
+
+def _safe_log(a, floor):
+    return jnp.log(jnp.maximum(a, floor))
+
+
+def _norm(d):
+    s2 = jnp.sum(d * d, axis=-1)
+    return jnp.where(s2 > 0, jnp.sqrt(jnp.where(s2 > 0, s2, 1.0)), 0.0)
+
+
+def fragment_labels(x: Float[Array, "n 3"], h: Float[Array, " n"], active: Bool[Array, " n"],
+                    idx: Int[Array, "n k"], *, link: float = 1.0, linkable: Bool[Array, " n"] | None = None
+                    ) -> Int[Array, " n"]:
+    """Friends-of-friends labels (not differentiable): i, j are friends when
+    |x_i - x_j| < link (h_i + h_j) and both are ``linkable`` (e.g. intact);
+    a label is the smallest particle index of its component (-1: inactive).
+
+    ``idx`` is a neighbour list whose cutoff covers the link length (the SPH
+    list, 2 max(h)(1 + skin) >= h_i + h_j for link <= 1).  Label propagation
+    with pointer jumping in a ``while_loop``; converges in O(log diameter)
+    sweeps for compact fragments."""
+    x, h = jax.lax.stop_gradient(x), jax.lax.stop_gradient(h)
+    n = x.shape[0]
+    ok = active if linkable is None else active & linkable
+    d = _norm(x[:, None, :] - x[idx])
+    friend = (d < link * (h[:, None] + h[idx])) & ok[:, None] & ok[idx] & (idx != jnp.arange(n)[:, None])
+    big = jnp.int32(n)
+
+    def sweep(lab):
+        nb = jnp.where(friend, lab[idx], big)
+        lab = jnp.minimum(lab, jnp.min(nb, axis=1))
+        return lab[lab]
+
+    def cond(c):
+        return c[1]
+
+    def body(c):
+        lab, _ = c
+        new = sweep(lab)
+        return new, jnp.any(new != lab)
+
+    lab0 = jnp.arange(n, dtype=jnp.int32)
+    lab, _ = jax.lax.while_loop(cond, body, (sweep(lab0), jnp.array(True)))
+    return jnp.where(active, lab, -1)
+
+
+def intact_weight(damage: Float[Array, " n"], threshold: float = 0.5, width: float = 0.05) -> Float[Array, " n"]:
+    """*Smooth* g = sigmoid((D_c - D) / w): 1 for intact, 0 for fractured material (D = d^3)."""
+    return jax.nn.sigmoid((threshold - damage) / width)
+
+
+def fragment_masses(labels: Int[Array, " n"], m: Float[Array, " n"], weight: Float[Array, " n"] | None = None
+                    ) -> Float[Array, " n"]:
+    """*Smooth in the weights*: M_f = sum_{i in f} m_i g_i, stored at the label's slot (0 elsewhere)."""
+    w = m if weight is None else m * weight
+    return jax.ops.segment_sum(jnp.where(labels >= 0, w, 0.0), jnp.maximum(labels, 0), num_segments=m.shape[0])
+
+
+def largest_fragment(labels: Int[Array, " n"], m: Float[Array, " n"]) -> Bool[Array, " n"]:
+    """Members of the most massive component (not differentiable)."""
+    mass = fragment_masses(labels, jax.lax.stop_gradient(m))
+    return labels == jnp.argmax(mass)
+
+
+def cumulative_sfd(masses: Float[Array, " F"], rho0: float, diameters: Float[Array, " B"], width: float = 0.1
+                   ) -> Float[Array, " B"]:
+    """*Smooth* cumulative count N(> D_b) = sum_f sigmoid((ln D_f - ln D_b) / width), D_f the
+    diameter of a sphere of mass M_f at density ``rho0`` [kg m^-3]; empty slots (M = 0) count 0.
+    ``width`` is in ln D (0.1: a +-10 % blur of each bin edge)."""
+    has = masses > 0
+    ln_d = (jnp.log(6.0 / jnp.pi / rho0) + jnp.log(jnp.where(has, masses, 1.0))) / 3.0
+    s = jax.nn.sigmoid((ln_d[:, None] - jnp.log(diameters)[None, :]) / width)
+    return jnp.sum(jnp.where(has[:, None], s, 0.0), axis=0)
+
+
+class BoundClump(eqx.Module):
+    fraction: Float[Array, ""]  # M_bound / M_total
+    weight: Float[Array, " n"]  # membership in [0, 1]
+    velocity: Float[Array, " 3"]  # centre-of-mass velocity of the clump [m/s]
+    position: Float[Array, " 3"]
+
+
+def bound_clump(x: Float[Array, "n 3"], v: Float[Array, "n 3"], m: Float[Array, " n"], active: Bool[Array, " n"],
+                seed: Float[Array, " n"], *, energy_scale, G: float = G_SI, softening=0.0, iterations: int = 30,
+                temperature: float = 0.1) -> BoundClump:
+    """*Smooth* iterated bound mass, the relaxation of Benz & Asphaug (1999) as
+    ``fragments.bound_mass`` computes it.
+
+    From the membership w (start: ``seed``, e.g. the largest fragment), the
+    clump's mass M, centre X and velocity V; each particle's specific energy
+    relative to it as a point mass, e_i = |v_i - V|^2 / 2 - G (M - w_i m_i) /
+    sqrt(|x_i - X|^2 + softening^2) (a member does not bind itself); then w_i = sigmoid(-e_i / (temperature x energy_scale)),
+    repeated ``iterations`` times (a fixed count, so reverse mode works).
+    ``energy_scale`` [J/kg] sets what "near zero" means, e.g. G M_tot / R_target.
+    As temperature -> 0 each sweep is the discrete test e_i < 0."""
+    act = active.astype(m.dtype)
+    mt = jnp.sum(m * act)
+
+    def sweep(w, _):
+        mw = m * w * act
+        M = jnp.sum(mw)
+        Ms = jnp.maximum(M, 1e-300 * mt)
+        X = jnp.sum(mw[:, None] * x, axis=0) / Ms
+        V = jnp.sum(mw[:, None] * v, axis=0) / Ms
+        r2 = jnp.sum((x - X) ** 2, axis=1) + softening**2
+        # a member does not bind itself: the clump's mass less the particle's share
+        e = 0.5 * jnp.sum((v - V) ** 2, axis=1) - G * (M - mw) / jnp.sqrt(jnp.maximum(r2, 1e-300))
+        return jax.nn.sigmoid(-e / (temperature * energy_scale)) * act, None
+
+    w, _ = jax.lax.scan(sweep, seed.astype(m.dtype) * act, None, length=iterations)
+    mw = m * w
+    M = jnp.sum(mw)
+    Ms = jnp.maximum(M, 1e-300 * mt)
+    return BoundClump(fraction=M / mt, weight=w, velocity=jnp.sum(mw[:, None] * v, axis=0) / Ms,
+                      position=jnp.sum(mw[:, None] * x, axis=0) / Ms)
+
+
+def speed_histogram(v: Float[Array, "n 3"], m: Float[Array, " n"], weight: Float[Array, " n"],
+                    reference_velocity: Float[Array, " 3"], edges: Float[Array, " E"], width: float = 0.1
+                    ) -> Float[Array, " E-1"]:
+    """*Smooth* mass fraction of the weighted particles (e.g. 1 - bound weight: the
+    ejecta) per speed bin [edges_b, edges_b+1) [m/s], speeds relative to
+    ``reference_velocity``; each edge is a sigmoid of width ``width`` in ln s.
+    Normalised by the total mass, so the bins sum to the ejected fraction inside
+    the edges."""
+    s = _norm(v - reference_velocity)
+    ln_s = _safe_log(s, 1e-300)
+    above = jax.nn.sigmoid((ln_s[:, None] - jnp.log(edges)[None, :]) / width)
+    inside = above[:, :-1] - above[:, 1:]
+    return jnp.sum((m * weight)[:, None] * inside, axis=0) / jnp.sum(m)
+
+
+def damage_histogram(damage: Float[Array, " n"], m: Float[Array, " n"], edges: Float[Array, " E"],
+                     width: float = 0.02) -> Float[Array, " E-1"]:
+    """*Smooth* mass fraction per damage bin (D = d^3 in [0, 1]), edges blurred by ``width``."""
+    above = jax.nn.sigmoid((damage[:, None] - edges[None, :]) / width)
+    return jnp.sum(m[:, None] * (above[:, :-1] - above[:, 1:]), axis=0) / jnp.sum(m)
+
+
+class Observation(eqx.Module):
+    """Which observables :func:`observe` computes, and their bins (SI).
+
+    ``sfd_diameters`` [m]: the D_b of N(> D_b); ``speed_edges`` [m/s];
+    ``damage_edges`` [-].  Widths and thresholds as in the functions above."""
+
+    sfd_diameters: Float[Array, " B"]
+    speed_edges: Float[Array, " E"]
+    damage_edges: Float[Array, " K"]
+    intact_threshold: float = 0.5
+    intact_width: float = 0.05
+    sfd_width: float = 0.1
+    speed_width: float = 0.1
+    damage_width: float = 0.02
+    bound_temperature: float = 0.1
+    bound_iterations: int = eqx.field(static=True, default=30)
+
+
+def default_observation(target_radius: float, dtype=jnp.float64) -> Observation:
+    """Bins for a target of ``target_radius`` [m]: D/D_t from 0.02 to 1 (10 log bins),
+    speeds 0.1 m/s .. 10 km/s (10 log bins), damage in 5 bins."""
+    d_t = 2.0 * target_radius
+    return Observation(sfd_diameters=jnp.asarray(d_t * jnp.logspace(jnp.log10(0.02), 0.0, 10), dtype),
+                       speed_edges=jnp.asarray(jnp.logspace(-1.0, 4.0, 11), dtype),
+                       damage_edges=jnp.asarray([-0.5, 0.01, 0.25, 0.5, 0.75, 0.99, 1.5], dtype))
+
+
+def observe(state, idx: Int[Array, "n k"], obs: Observation, *, rho0: float, energy_scale, G: float = G_SI
+            ) -> dict:
+    """The observables of a final state (module docstring), given its neighbour list ``idx``.
+
+    ``largest_remnant`` M_bound / M_tot (smooth bound clump seeded by the largest
+    geometric fragment); ``sfd`` N(> D_b) of intact fragments (labels linking
+    particles with D below ``intact_threshold``, masses weighted by the smooth
+    intact weight); ``speeds`` the ejecta (1 - bound weight) mass fraction per
+    speed bin relative to the clump; ``damage`` the mass fraction per damage bin;
+    ``mean_damage`` the mass-weighted mean D; ``fragments`` the number of labels
+    holding mass (not differentiable, for reports)."""
+    D = jnp.zeros_like(state.m) if state.damage is None else state.damage**3
+    act = state.active
+    m = jnp.where(act, state.m, 0.0)
+    geometric = fragment_labels(state.x, state.h, act, idx)
+    intact = D < obs.intact_threshold
+    labels = fragment_labels(state.x, state.h, act, idx, linkable=intact)
+    # fractured particles are dust, not fragments: only intact particles form SFD entries
+    labels = jnp.where(intact, labels, -1)
+    masses = fragment_masses(labels, m, intact_weight(D, obs.intact_threshold, obs.intact_width))
+    clump = bound_clump(state.x, state.v, m, act, largest_fragment(geometric, m), energy_scale=energy_scale, G=G,
+                        iterations=obs.bound_iterations, temperature=obs.bound_temperature)
+    return {"largest_remnant": clump.fraction,
+            "sfd": cumulative_sfd(masses, rho0, obs.sfd_diameters, obs.sfd_width),
+            "speeds": speed_histogram(state.v, m, 1.0 - clump.weight, clump.velocity, obs.speed_edges,
+                                      obs.speed_width),
+            "damage": damage_histogram(D, m, obs.damage_edges, obs.damage_width),
+            "mean_damage": jnp.sum(m * D) / jnp.sum(m),
+            "fragments": jnp.sum(masses > 0)}
+
+
+TERMS = ("largest_remnant", "sfd", "speeds", "damage")
+
+
+HISTOGRAM_FLOOR = 1e-4  # mass fraction below which a histogram bin's misfit saturates
+
+
+def loss_terms(pred: dict, ref: dict) -> dict:
+    """Dimensionless squared misfits per observable:
+    largest_remnant (f - f_ref)^2; sfd mean_b (ln(1 + N) - ln(1 + N_ref))^2;
+    speeds and damage mean_b (ln(h + f) - ln(h_ref + f))^2 with f =
+    ``HISTOGRAM_FLOOR``: histograms span decades, so each bin's misfit is
+    relative, and bins holding less than ~1e-4 of the mass do not dominate."""
+    out = {}
+    if "largest_remnant" in ref:
+        out["largest_remnant"] = (pred["largest_remnant"] - ref["largest_remnant"]) ** 2
+    if "sfd" in ref:
+        out["sfd"] = jnp.mean((jnp.log1p(pred["sfd"]) - jnp.log1p(ref["sfd"])) ** 2)
+    for k in ("speeds", "damage"):
+        if k in ref:
+            out[k] = jnp.mean((jnp.log(pred[k] + HISTOGRAM_FLOOR) - jnp.log(ref[k] + HISTOGRAM_FLOOR)) ** 2)
+    return out
+
+
+__all__ = ["Observation", "default_observation", "observe", "loss_terms", "TERMS","fragment_labels", "intact_weight", "fragment_masses", "largest_fragment", "cumulative_sfd",
+           "BoundClump", "bound_clump", "speed_histogram", "damage_histogram"]

@@ -1,0 +1,152 @@
+"""The calibration driver: config validation, reference files, resume, NaN guard,
+and (slow) the twin experiment."""
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from jaxsph import calibrate
+from jaxsph.cli import main
+from jaxsph.config import ConfigError
+
+BASE = """
+[calibration]
+run = "seed-1km"
+particles = 120
+end_time = 0.2
+iterations = {iterations}
+learning_rate = {lr}
+
+[calibration.parameters.weibull_m]
+start = 7.0
+{bounds}
+
+[calibration.objective]
+damage = 1.0
+speeds = 1.0
+sfd = 1.0
+
+[calibration.reference]
+kind = "twin"
+truth = {{ weibull_m = 9.0 }}
+"""
+
+
+def text(iterations=3, lr=0.05, bounds="lower = 2.0\nupper = 20.0"):
+    return BASE.format(iterations=iterations, lr=lr, bounds=bounds)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (text().replace("weibull_m]", "weibul_m]"), r"unknown parameter name\(s\) \['weibul_m'\]"),
+    (text(bounds="lower = 8.0\nupper = 20.0"), r"bounds \[8.0, 20.0\] exclude start = 7.0"),
+    (text(bounds="lower = 9.0\nupper = 3.0"), "lower = 9.0 must be below upper = 3.0"),
+    (text().replace("learning_rate = 0.05", "learning_rate = -1.0"), r"calibration.learning_rate = -1.0"),
+    (text().replace('optimizer', 'x') .replace("iterations = 3", "iterations = 3\noptimiser = \"adam\""),
+     r"calibration.optimiser: unknown key"),
+    (text().replace("truth = { weibull_m = 9.0 }", "truth = { weibull_q = 9.0 }"), "weibull_q"),
+    (text().replace("damage = 1.0\nspeeds = 1.0\nsfd = 1.0", "damage = 0.0\nspeeds = 0\nsfd = 0"), "every weight is 0"),
+])
+def test_config_errors_name_the_key(bad, match):
+    with pytest.raises(ConfigError, match=match):
+        calibrate.loads(bad)
+
+
+def _write_ref(path, rows, header=calibrate.REFERENCE_COLUMNS):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def test_reference_file_checks(tmp_path):
+    p = tmp_path / "ref.csv"
+    _write_ref(p, [("sfd", 10.0, "", "m", 3.0), ("sfd", 20.0, "", "m", 1.0),
+                   ("speeds", 1.0, 10.0, "m/s", 0.1), ("speeds", 10.0, 100.0, "m/s", 0.01),
+                   ("largest_remnant", "", "", "1", 0.4)])
+    obs, ref = calibrate.read_reference(str(p))
+    assert np.allclose(obs.sfd_diameters, [10.0, 20.0]) and np.allclose(obs.speed_edges, [1.0, 10.0, 100.0])
+    assert float(ref["largest_remnant"]) == 0.4
+    _write_ref(p, [("sfd", 10.0, 3.0)], header=("observable", "diameter", "count"))
+    with pytest.raises(calibrate.CalibrationError, match="expected exactly"):
+        calibrate.read_reference(str(p))
+    _write_ref(p, [("sfd", 0.01, "", "km", 3.0)])
+    with pytest.raises(calibrate.CalibrationError, match=r"sfd is given in 'km'; it must be in 'm'"):
+        calibrate.read_reference(str(p))
+    _write_ref(p, [("speeds", 1.0, 10.0, "km/s", 0.1)])
+    with pytest.raises(calibrate.CalibrationError, match="must be in 'm/s'"):
+        calibrate.read_reference(str(p))
+    _write_ref(p, [("largest_remnant", "", "", "1", 40.0)])
+    with pytest.raises(calibrate.CalibrationError, match=r"mass fraction in \[0, 1\]"):
+        calibrate.read_reference(str(p))
+    _write_ref(p, [("speeds", 1.0, 10.0, "m/s", 0.1), ("speeds", 20.0, 100.0, "m/s", 0.01)])
+    with pytest.raises(calibrate.CalibrationError, match="contiguous"):
+        calibrate.read_reference(str(p))
+
+
+@pytest.mark.slow
+def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
+    """An interrupted fit, resumed, ends where the uninterrupted one does."""
+    t = text(iterations=4)
+    full = calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "full"), progress=False)
+    real = calibrate._save_checkpoint
+    calls = []
+
+    def interrupt(path, it, *a):
+        real(path, it, *a)
+        calls.append(it)
+        if it == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(calibrate, "_save_checkpoint", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "cut"), progress=False)
+    monkeypatch.setattr(calibrate, "_save_checkpoint", real)
+    with pytest.raises(calibrate.CalibrationError, match="already holds a calibration"):
+        calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "cut"), progress=False)
+    res = calibrate.calibrate(None, None, str(tmp_path / "cut"), resume=True, progress=False)
+    assert res["params"]["weibull_m"] == pytest.approx(full["params"]["weibull_m"], rel=1e-12)
+    with open(tmp_path / "cut" / "trajectory.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
+    for name in ("loss.png", "parameters.png", "fit.png", "result.json", "reference.csv"):
+        assert os.path.exists(tmp_path / "cut" / name)
+
+
+@pytest.mark.slow
+def test_optimizer_blowing_up_is_a_clear_error(tmp_path):
+    """No bounds and an absurd step: ln m jumps by ~1e3, the run goes non-finite."""
+    t = text(iterations=5, lr=1e3, bounds="")
+    with pytest.raises(calibrate.CalibrationError, match=r"non-finite|did not complete"):
+        calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "nan"), progress=False)
+    assert os.path.exists(tmp_path / "nan" / "trajectory.csv")
+
+
+def test_cli_calibrate_errors(tmp_path, capsys):
+    cfgp = tmp_path / "c.toml"
+    cfgp.write_text(text(bounds="lower = 8.0"))
+    assert main(["calibrate", str(cfgp), "--out", str(tmp_path / "o")]) == 2
+    assert "exclude start" in capsys.readouterr().err
+    assert main(["calibrate", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_twin_experiment_recovers_weibull_m_and_shear_modulus(tmp_path):
+    """calibration/twin-weibull.toml: 500 particles, first 0.15 s of the seed impact
+    (OpenSPH conventions), m and mu from 30 % off, L-BFGS.  Tolerance 5 %: the loss is
+    flat along a valley where m and mu trade off; loss <= 1e-2 was reached within
+    4 % / 2 % of the truth on the measured trajectory (the config's comment)."""
+    path = os.path.join(os.path.dirname(__file__), "..", "calibration", "twin-weibull.toml")
+    cfg, t = calibrate.load(path)
+    res = calibrate.calibrate(cfg, t, str(tmp_path / "twin"), progress=False)
+    truth = cfg["reference"]["truth"]
+    for k, v in truth.items():
+        assert res["params"][k] == pytest.approx(v, rel=TWIN_TOLERANCE), (k, res["params"])
+    with open(tmp_path / "twin" / "result.json") as f:
+        assert json.load(f)["best_loss"] < 1e-2
+
+
+TWIN_TOLERANCE = 0.05
