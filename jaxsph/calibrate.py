@@ -147,6 +147,11 @@ def loads(text: str, base_dir: str = ".") -> dict:
             check_names(ref["truth"])
         except ValueError as e:
             raise ConfigError(f"calibration.reference.truth: {e}") from None
+        for name, v in ref["truth"].items():
+            ok = isinstance(v, NUM) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or (PARAMETERS[name][3] and not v > 0):
+                raise ConfigError(f"calibration.reference.truth.{name} = {v!r}: must be a finite number"
+                                  f"{' > 0' if PARAMETERS[name][3] else ''} ({PARAMETERS[name][2] or '-'})")
     elif not ref["file"]:
         raise ConfigError("calibration.reference.file: kind = \"file\" needs the path of a reference.csv")
     cfg["reference"] = ref
@@ -165,7 +170,12 @@ def run_config(cfg: dict) -> dict:
         with open(path, "rb") as f:
             raw = tomllib.load(f)
     if cfg["particles"]:
-        raw["bodies"][0]["particles"] = int(cfg["particles"])
+        target = raw.get("impact", {}).get("target", "target")
+        bodies = [b for b in raw.get("bodies", []) if b.get("name") == target] or raw.get("bodies", [])[:1]
+        if not bodies:
+            raise ConfigError(f"calibration.run = {run!r}: the run config has no bodies")
+        bodies[0]["particles"] = int(cfg["particles"])
+        bodies[0].pop("spacing", None)
     return _config.validate(raw)
 
 
@@ -214,8 +224,8 @@ def read_reference(path: str, dtype=jnp.float64) -> tuple[Observation, dict]:
             raise CalibrationError(f"{path}:{n}: largest_remnant = {val!r} is a mass fraction in [0, 1]")
         if k in ("sfd", "speeds") and (lo is None or lo <= 0):
             raise CalibrationError(f"{path}:{n}: {k} needs lower > 0 ({REFERENCE_UNITS[k]})")
-        if k in ("speeds", "damage") and (hi is None or not hi > lo):
-            raise CalibrationError(f"{path}:{n}: {k} needs upper > lower")
+        if k in ("speeds", "damage") and (lo is None or hi is None or not hi > lo):
+            raise CalibrationError(f"{path}:{n}: {k} needs both lower and upper, upper > lower")
         got[k].append((lo, hi, val))
     ref: dict = {}
     defaults = default_observation(1.0, dtype)
@@ -335,7 +345,10 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
         if text is not None and text != stored:
             raise CalibrationError(f"--resume {out_dir!r}: the given config differs from the stored config.toml")
         text = stored
-        cfg = loads(text, cfg["base_dir"] if cfg else ".")
+        # relative paths in the config (run, reference.file) are relative to where it was first read
+        with open(os.path.join(out_dir, "calibration.json"), encoding="utf-8") as f:
+            base_dir = json.load(f)["base_dir"]
+        cfg = loads(text, base_dir)
     elif os.path.exists(os.path.join(out_dir, "trajectory.csv")):
         raise CalibrationError(f"{out_dir!r} already holds a calibration; use --resume or another --out")
     os.makedirs(out_dir, exist_ok=True)
@@ -351,6 +364,8 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
         if not resume:
             with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
                 f.write(text)
+            with open(os.path.join(out_dir, "calibration.json"), "w", encoding="utf-8") as f:
+                json.dump({"version": __version__, "base_dir": os.path.abspath(cfg["base_dir"])}, f)
         rcfg = run_config(cfg)
         log(f"jaxsph {__version__} calibrate: {cfg['optimizer']}, {cfg['iterations']} iterations, parameters "
             f"{list(cfg['parameters'])}, impact {cfg['run']!r} to t = {cfg['end_time']:g} s")
@@ -378,9 +393,28 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                 g.write(f.read())
         obs, ref = read_reference(ref_path)
         tf = make_transform(cfg["parameters"])
-        loss = make_loss(exp, obs, ref, cfg["objective"], tf)
-        value_and_grad = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
         opt = _optimizer(cfg)
+
+        def compiled(exp):
+            """(value_and_grad, update) of the loss through ``exp``."""
+            loss = make_loss(exp, obs, ref, cfg["objective"], tf)
+
+            def scalar_loss(th):
+                # the line search probes unprojected points: keep them in bounds, and make a run that
+                # overflowed its capacities an infinitely bad point rather than a silent one
+                val, (_, pred, diag) = loss(tf.project(th))
+                broken = diag["bad"] | diag["shortened"] | pred["overflow"]
+                return jnp.where(broken, jnp.inf, val)
+
+            if cfg["optimizer"] == "adam":
+                update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th))
+            else:
+                # one compiled update: the zoom line search calls the loss (and its gradient) inside
+                update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g,
+                                                                        value_fn=scalar_loss))
+            return eqx.filter_jit(jax.value_and_grad(loss, has_aux=True)), update
+
+        value_and_grad, update = compiled(exp)
         theta = tf.to_theta({n: jnp.asarray(float(p["start"])) for n, p in cfg["parameters"].items()})
         opt_state = opt.init(theta)
         it0 = 0
@@ -393,26 +427,30 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             log(f"resuming at iteration {it0} from {ckpt}")
         else:
             rows = []
-        scalar_loss = lambda th: loss(th)[0]
-        if cfg["optimizer"] == "adam":
-            update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th))
-        else:
-            # one compiled update: the zoom line search calls the loss (and its gradient) inside
-            update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g,
-                                                                    value_fn=scalar_loss))
         wall0 = time.perf_counter()
         stop = "iterations"
         for it in range(it0, cfg["iterations"]):
             (val, (terms, pred, diag)), grad = value_and_grad(theta)
             params = tf.to_params(theta)
-            if bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"]):
+            incomplete = lambda: bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"])
+            if incomplete():
+                # the step or neighbour capacity was sized at other parameters: size it here too
+                # (same physics: capacities only add no-op steps and padding) and redo the iteration
+                log(f"  iteration {it}: the run at {_fmt(params)} exceeded the experiment's capacities; "
+                    f"re-sizing it")
+                check.append({n: float(v) for n, v in params.items()})
+                exp = make_experiment(rcfg, end_time=cfg["end_time"], width=cfg["width"],
+                                      margin=cfg["step_margin"], check=check, log=log)
+                value_and_grad, update = compiled(exp)
+                (val, (terms, pred, diag)), grad = value_and_grad(theta)
+            if incomplete():
                 raise CalibrationError(f"iteration {it}: the impact run at {_fmt(params)} did not complete "
                                        f"(neighbour capacity or step capacity exceeded): the parameters left the "
                                        f"range the experiment was sized for")
             if not (bool(jnp.isfinite(val)) and bool(jnp.all(jnp.isfinite(grad)))):
                 raise CalibrationError(f"iteration {it}: non-finite loss {float(val)!r} or gradient "
-                                       f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last good iterate is in "
-                                       f"{ckpt}")
+                                       f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last saved iterate (if any) "
+                                       f"is in {ckpt}")
             row = {"iteration": it, "loss": float(val), **{f"term_{k}": float(v) for k, v in terms.items()},
                    **{n: float(v) for n, v in params.items()}, "grad_norm": float(jnp.linalg.norm(grad)),
                    "wall_s": time.perf_counter() - wall0}
@@ -429,7 +467,7 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             new = tf.project(optax.apply_updates(theta, updates))
             if not bool(jnp.all(jnp.isfinite(new))):
                 raise CalibrationError(f"iteration {it}: the optimiser produced a non-finite step "
-                                       f"{np.asarray(updates).tolist()}; the last good iterate is in {ckpt}")
+                                       f"{np.asarray(updates).tolist()}; the last saved iterate (if any) is in {ckpt}")
             theta = new
             if (it + 1) % cfg["checkpoint_every"] == 0:
                 _save_checkpoint(ckpt, it + 1, theta, opt_state, best)

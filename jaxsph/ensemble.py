@@ -71,6 +71,9 @@ def _member(exp: Experiment, obs: Observation, angle, speed):
 def mesh(devices: int | None = None):
     """A 1-D mesh "batch" over the first ``devices`` of ``jax.devices()`` (all by default)."""
     devs = jax.devices()
+    if devices is not None and jax.process_count() > 1:
+        raise ValueError(f"devices = {devices}: with {jax.process_count()} processes the ensemble uses every "
+                         f"device of every process; leave devices unset")
     if devices is not None:
         if not 1 <= devices <= len(devs):
             raise ValueError(f"devices = {devices}: this run has {len(devs)} device(s) ({devs[0].platform})")
@@ -134,10 +137,12 @@ def sweep(cfg: dict, out_dir: str, *, angles, speeds=None, end_time: float, devi
     wall = time.perf_counter() - wall0
     bad = np.nonzero(res["bad"] | res["shortened"])[0]
     if bad.size:
-        raise RuntimeError(f"ensemble members {bad.tolist()} (angles {A[bad].tolist()}, speeds {S[bad].tolist()}) "
+        raise ValueError(f"ensemble members {bad.tolist()} (angles {A[bad].tolist()}, speeds {S[bad].tolist()}) "
                            f"did not complete: neighbour or step capacity exceeded; rerun with a larger margin")
     rows = [{"angle_deg": float(A[i]), "speed_m_s": float(S[i]),
              **{k: float(res[k][i]) for k in SCALARS}} for i in range(A.size)]
+    if jax.process_index() != 0:  # every process holds the gathered results; one writes them
+        return {"rows": rows, "devices": nd, "wall_s": wall, "result": res}
     with open(os.path.join(out_dir, "ensemble.csv"), "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()

@@ -247,6 +247,12 @@ class DensitySum(eqx.Module):
 RATE_FLOOR = 1e-50  # SI; rates below it never limit a step (see Hydro.time_step)
 
 
+def rate_floor(dtype) -> float:
+    """RATE_FLOOR, raised to tiny^(1/4) where the dtype cannot hold it (float32: 3e-10):
+    the guarded quotients x / rate^2 must stay finite."""
+    return max(RATE_FLOOR, float(jnp.finfo(dtype).tiny) ** 0.25)
+
+
 @dataclasses.dataclass(frozen=True)
 class TimeStepCriteria:
     """dt = min over active particles of the enabled criteria (None disables one):
@@ -397,13 +403,14 @@ class Hydro(eqx.Module):
             # A vanishing acceleration must not reach reverse mode: d(h/a)/da = -h/a^2 overflows
             # for a tiny a, and inf x 0 (the cotangent of a particle that is not the minimum) is
             # NaN.  Accelerations below RATE_FLOOR would allow steps of > 1e50 s: ignored.
-            pushed = act & (a2 > RATE_FLOOR**2)
+            floor = rate_floor(a2.dtype)
+            pushed = act & (a2 > floor**2)
             amag = jnp.sqrt(jnp.where(pushed, a2, 1.0))
             dt_a = ts.acceleration * jnp.sqrt(state.h / amag)
             dt = jnp.minimum(dt, jnp.min(jnp.where(pushed, dt_a, big)))
         if ts.derivative is not None:
             for q, dq, qmin in ((state.rho, deriv.rho, ts.rho_min), (state.u, deriv.u, ts.u_min)):
-                changing = act & (jnp.abs(dq) > RATE_FLOOR)
+                changing = act & (jnp.abs(dq) > rate_floor(dq.dtype))
                 lim = ts.derivative * (jnp.abs(q) + qmin) / jnp.where(changing, jnp.abs(dq), 1.0)
                 dt = jnp.minimum(dt, jnp.min(jnp.where(changing, lim, big)))
         return jnp.minimum(dt, ts.dt_max)

@@ -163,7 +163,7 @@ class Experiment(eqx.Module):
 
     def run(self, params: dict) -> tuple[ParticleState, dict]:
         """State at ``end_time`` and diagnostics: ``t`` (the time reached; less than
-        ``end_time`` when a Courant-limited step shortened the run) and ``bad`` (a
+        ``end_time`` when the step capacity ran out: ``shortened``) and ``bad`` (a
         neighbour capacity overflowed or the list went stale: results unusable)."""
         model, s0 = self.initial_state(params)
         nl = neighbors.build(self.spec, model.space, s0.x, s0.h, s0.active)
@@ -219,7 +219,7 @@ def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: f
     sizes the neighbour capacities and counts the steps; the scan gets
     ``margin`` x that many, so parameters that need somewhat more steps still
     reach ``end_time`` (``run`` reports ``shortened`` when they do not).
-    ``check``: further parameter dicts (e.g. a fit's start and bounds) at
+    ``check``: further parameter dicts (e.g. a fit's start and a twin's truth) at
     which the capacities must also suffice; they are grown until they do.
     """
     if cfg["impact"] is None:

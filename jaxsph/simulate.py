@@ -213,10 +213,11 @@ def integrate_steps(model, stepper, spec: CellListSpec, state: ParticleState, nl
     steps of the ``n_steps`` are no-ops), so ``n_steps`` is a capacity and the
     time reached is exact unless the capacity ran out (``t < t_end``).
     ``list_limit`` = f caps every step at f skin min_i(h_i / |v_i|): no
-    particle moves more than f of its list budget per step.  There is no
-    rejected step in a scan, so this (with the look-ahead rebuild) is what
-    keeps the list exact when one fast particle (a one-particle projectile)
-    would cross its skin within a single Courant step.
+    particle moves more than f of its list budget per step, so that the
+    look-ahead rebuild keeps the list exact when one fast particle (a
+    one-particle projectile) would cross its skin within a Courant step.  A
+    step that still leaves the list stale is redone from a fresh list (under
+    ``vmap`` that ``cond`` becomes a ``select``: both branches run).
 
     Memory of reverse mode: ``checkpoint`` alone stores the carry of every
     step (linear in ``n_steps``); with ``chunk`` = c the steps run as
@@ -241,6 +242,16 @@ def integrate_steps(model, stepper, spec: CellListSpec, state: ParticleState, nl
         if list_limit is not None:
             limit = jnp.minimum(limit, list_limit * spec.skin_fraction * _crossing(state))
         new, new_carry, dt, _ = stepper.step(model, state, nl, carry, limit)
+
+        # a step that left the list stale (h growth or an acceleration the look-ahead did not
+        # foresee) is redone from a fresh list, as simulate's rejected steps are
+        def redo():
+            fresh = neighbors.build(spec, model.space, state.x, state.h, state.active)
+            n2, c2, dt2, _ = stepper.step(model, state, fresh, carry, limit)
+            return n2, c2, dt2, fresh
+
+        went_stale = (neighbors.staleness(nl, model.space, new.x, new.h) > 1.0) & ~stale
+        new, new_carry, dt, nl = jax.lax.cond(went_stale, redo, lambda: (new, new_carry, dt, nl))
         new_bad = bad | nl.overflow | (neighbors.staleness(nl, model.space, new.x, new.h) > 1.0)
         live = k < n_steps
         if t_end is not None:

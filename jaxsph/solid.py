@@ -51,8 +51,8 @@ import jax.numpy as jnp
 
 from . import fracture as frac
 from . import tensor
-from .equations import (RATE_FLOOR, ArtificialStress, CorrectionMoments, Hydro, MonaghanViscosity, PairTerms, StressForce,
-                        TimeStepCriteria, VelocityGradient, _Combined)
+from .equations import (ArtificialStress, CorrectionMoments, Hydro, MonaghanViscosity, PairTerms, StressForce,
+                        TimeStepCriteria, VelocityGradient, _Combined, rate_floor)
 from .fracture import GradyKipp
 from .materials import STRENGTH_KEYS
 from .neighbors import NeighborList
@@ -256,15 +256,15 @@ class Solid(Hydro):
         big = jnp.asarray(jnp.finfo(state.h.dtype).max, state.h.dtype)
         if ts.damage is not None and deriv.damage is not None:
             rate = jnp.abs(deriv.damage)
-            # a smooth flaw count leaves tiny positive rates (1e-300 /s): excluded below RATE_FLOOR,
+            # a smooth flaw count leaves tiny positive rates (1e-300 /s): excluded below equations.rate_floor,
             # or -x / rate^2 overflows in reverse mode and inf x 0 = NaN
-            growing = state.active & (rate > RATE_FLOOR) & (state.damage < 1.0)
+            growing = state.active & (rate > rate_floor(rate.dtype)) & (state.damage < 1.0)
             lim = ts.damage * (jnp.abs(state.damage) + ts.damage_min) / jnp.where(growing, rate, 1.0)
             dt = jnp.minimum(dt, jnp.min(jnp.where(growing, lim, big)))
         if ts.stress is not None:
             s2 = jnp.sum(state.S**2, axis=(1, 2))
             r2 = jnp.sum(deriv.S**2, axis=(1, 2))
-            changing = state.active & (r2 > RATE_FLOOR**2)
+            changing = state.active & (r2 > rate_floor(r2.dtype) ** 2)
             lim = ts.stress * jnp.sqrt((s2 + ts.stress_min**2) / jnp.where(changing, r2, 1.0))
             lim = jnp.where(changing, lim, big)
             dt = jnp.minimum(dt, jnp.min(jnp.where(state.active, lim, big)))

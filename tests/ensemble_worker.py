@@ -1,7 +1,7 @@
 """Run a tiny angle ensemble in a fresh process (the device count and the
 distributed runtime must be set before JAX starts); used by test_ensemble.py.
 
-    python ensemble_worker.py OUT.npz single|sharded [DEVICES]
+    python ensemble_worker.py OUT.npz single|sharded [DEVICES [MEMBERS]]
     python ensemble_worker.py OUT.npz process PID NPROC PORT   (2 local devices each)
 """
 
@@ -36,7 +36,8 @@ SPEEDS = np.full(4, 5000.0)
 cfg = config.validate(config.preset("seed-1km", particles=120))
 exp = make_experiment(cfg, end_time=0.25, margin=1.5)
 obs = default_observation(exp.target_radius)
-res = run_batch(exp, obs, ANGLES, SPEEDS, shard=mode != "single")
+k = int(sys.argv[4]) if mode == "sharded" and len(sys.argv) > 4 else len(ANGLES)  # fewer: padded batch
+res = run_batch(exp, obs, ANGLES[:k], SPEEDS[:k], shard=mode != "single")
 if mode != "process" or jax.process_index() == 0:
     np.savez(out, devices=len(jax.devices()), **{k: v for k, v in res.items()})
 if mode == "process":

@@ -44,9 +44,11 @@ def text(iterations=3, lr=0.05, bounds="lower = 2.0\nupper = 20.0"):
     (text(bounds="lower = 8.0\nupper = 20.0"), r"bounds \[8.0, 20.0\] exclude start = 7.0"),
     (text(bounds="lower = 9.0\nupper = 3.0"), "lower = 9.0 must be below upper = 3.0"),
     (text().replace("learning_rate = 0.05", "learning_rate = -1.0"), r"calibration.learning_rate = -1.0"),
-    (text().replace('optimizer', 'x') .replace("iterations = 3", "iterations = 3\noptimiser = \"adam\""),
+    (text().replace("iterations = 3", "iterations = 3\noptimiser = \"adam\""),
      r"calibration.optimiser: unknown key"),
     (text().replace("truth = { weibull_m = 9.0 }", "truth = { weibull_q = 9.0 }"), "weibull_q"),
+    (text().replace("truth = { weibull_m = 9.0 }", "truth = { weibull_m = -1.0 }"),
+     r"calibration.reference.truth.weibull_m = -1.0: must be a finite number > 0"),
     (text().replace("damage = 1.0\nspeeds = 1.0\nsfd = 1.0", "damage = 0.0\nspeeds = 0\nsfd = 0"), "every weight is 0"),
 ])
 def test_config_errors_name_the_key(bad, match):
@@ -81,6 +83,9 @@ def test_reference_file_checks(tmp_path):
     _write_ref(p, [("largest_remnant", "", "", "1", 40.0)])
     with pytest.raises(calibrate.CalibrationError, match=r"mass fraction in \[0, 1\]"):
         calibrate.read_reference(str(p))
+    _write_ref(p, [("damage", "", 0.5, "1", 0.1)])
+    with pytest.raises(calibrate.CalibrationError, match="needs both lower and upper"):
+        calibrate.read_reference(str(p))
     _write_ref(p, [("speeds", 1.0, 10.0, "m/s", 0.1), ("speeds", 20.0, 100.0, "m/s", 0.01)])
     with pytest.raises(calibrate.CalibrationError, match="contiguous"):
         calibrate.read_reference(str(p))
@@ -89,8 +94,13 @@ def test_reference_file_checks(tmp_path):
 @pytest.mark.slow
 def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
     """An interrupted fit, resumed, ends where the uninterrupted one does."""
-    t = text(iterations=4)
-    full = calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "full"), progress=False)
+    from jaxsph import config
+
+    (tmp_path / "run.toml").write_text(config.preset_text("seed-1km", 120))
+    t = text(iterations=4).replace('run = "seed-1km"', 'run = "run.toml"')
+    (tmp_path / "c.toml").write_text(t)
+    monkeypatch.chdir(tmp_path / "..")  # relative paths resolve against the config, not the cwd
+    full = calibrate.calibrate(*calibrate.load(str(tmp_path / "c.toml")), str(tmp_path / "full"), progress=False)
     real = calibrate._save_checkpoint
     calls = []
 
@@ -102,10 +112,10 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
 
     monkeypatch.setattr(calibrate, "_save_checkpoint", interrupt)
     with pytest.raises(KeyboardInterrupt):
-        calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "cut"), progress=False)
+        calibrate.calibrate(*calibrate.load(str(tmp_path / "c.toml")), str(tmp_path / "cut"), progress=False)
     monkeypatch.setattr(calibrate, "_save_checkpoint", real)
     with pytest.raises(calibrate.CalibrationError, match="already holds a calibration"):
-        calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "cut"), progress=False)
+        calibrate.calibrate(*calibrate.load(str(tmp_path / "c.toml")), str(tmp_path / "cut"), progress=False)
     res = calibrate.calibrate(None, None, str(tmp_path / "cut"), resume=True, progress=False)
     assert res["params"]["weibull_m"] == pytest.approx(full["params"]["weibull_m"], rel=1e-12)
     with open(tmp_path / "cut" / "trajectory.csv") as f:
@@ -137,8 +147,8 @@ def test_cli_calibrate_errors(tmp_path, capsys):
 def test_twin_experiment_recovers_weibull_m_and_shear_modulus(tmp_path):
     """calibration/twin-weibull.toml: 500 particles, first 0.15 s of the seed impact
     (OpenSPH conventions), m and mu from 30 % off, L-BFGS.  Tolerance 5 %: the loss is
-    flat along a valley where m and mu trade off; loss <= 1e-2 was reached within
-    4 % / 2 % of the truth on the measured trajectory (the config's comment)."""
+    flat along a valley where m and mu trade off; on the measured trajectory loss 1.1e-2
+    was 4 % / 1.7 % from the truth and loss 2.1e-3 2.8 % / 2.7 % (the config's comment)."""
     path = os.path.join(os.path.dirname(__file__), "..", "calibration", "twin-weibull.toml")
     cfg, t = calibrate.load(path)
     res = calibrate.calibrate(cfg, t, str(tmp_path / "twin"), progress=False)

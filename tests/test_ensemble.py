@@ -77,13 +77,15 @@ def unsharded(tmp_path_factory):
     return np.load(out)
 
 
-def _assert_identical(a, b):
+def _assert_identical(a, b, k=None):
     # Not bit for bit: the flag above makes the probed reductions batch-invariant, but some
     # other kernel of the run still sums in a batch-size-dependent order, and the chaotic damage
     # dynamics amplify that round-off (measured: 3.8e-11 absolute on largest_remnant ~4e-3 after
     # 0.25 s; 1.1e-6 relative without the flag in notebooks/03). 1e-5 relative bounds both.
-    for k in KEYS:
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-12, err_msg=k)
+    n = len(a["mean_damage"]) if k is None else k
+    for key in KEYS:
+        np.testing.assert_allclose(a[key], b[key][:n], rtol=1e-5, atol=1e-12, err_msg=key)
+    assert len(a["mean_damage"]) == n
     assert not a["bad"].any() and not a["shortened"].any()
     assert len({round(float(v), 6) for v in a["mean_damage"]}) > 1
 
@@ -96,6 +98,11 @@ def test_sharded_over_four_host_devices_is_identical(unsharded, tmp_path):
     res = np.load(out)
     assert int(res["devices"]) == 4
     _assert_identical(res, unsharded)
+    # 3 members over 4 devices: the batch is padded with a copy of the last and cut back
+    out3 = tmp_path / "sharded3.npz"
+    rc, logs = _wait([_worker(out3, "sharded", 4, 3)])
+    assert rc == [0], logs[0][-3000:]
+    _assert_identical(np.load(out3), unsharded, 3)
 
 
 @pytest.mark.slow

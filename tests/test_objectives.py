@@ -58,7 +58,8 @@ def test_labels_equal_numpy_friends_of_friends(clusters):
     D = np.asarray(st.damage) ** 3
     lab_d = np.asarray(objectives.fragment_labels(st.x, st.h, st.active, nl.idx, linkable=jnp.asarray(D < 0.5)))
     ref_d = fragments.friends_of_friends(np.asarray(st.x), np.asarray(st.h), damage=D, damage_threshold=0.5)
-    assert len({(a, b) for a, b in zip(lab_d, ref_d)}) == len(set(ref_d.tolist()))
+    assert len({(a, b) for a, b in zip(lab_d, ref_d)}) == len(set(ref_d.tolist())) == len(set(lab_d.tolist()))
+    assert len(set(lab_d.tolist())) > len(set(lab.tolist()))  # damage splits fragments
 
 
 def test_bound_clump_tends_to_the_discrete_estimate(clusters):
@@ -110,8 +111,14 @@ def test_observable_gradients_match_finite_differences(clusters, term):
     fd = float((f(eps) - f(-eps)) / (2 * eps))
     assert np.isfinite(g) and abs(g) > 0
     assert g == pytest.approx(fd, rel=1e-5)
-    lab = lambda s: np.asarray(objectives.fragment_labels(st.x + s * dx, st.h, st.active, nl.idx))
-    assert np.array_equal(lab(eps), lab(-eps))
+    def labels(s):
+        x, D = st.x + s * dx, (st.damage + s * dd) ** 3
+        geo = objectives.fragment_labels(x, st.h, st.active, nl.idx)
+        intact = objectives.fragment_labels(x, st.h, st.active, nl.idx, linkable=D < obs.intact_threshold)
+        return np.asarray(geo), np.asarray(intact), np.asarray(D < obs.intact_threshold)
+
+    for a, b in zip(labels(eps), labels(-eps)):
+        assert np.array_equal(a, b)
 
 
 @pytest.fixture(scope="module")
