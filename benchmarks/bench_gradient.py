@@ -7,7 +7,9 @@
    misfits, parameters ln m and ln mu) against one forward run of the same
    experiment: wall time after compilation (best of 3) and the compiled
    programs' temporary buffers (XLA ``memory_analysis``), the peak memory of a
-   call that the process RSS cannot separate from compilation.
+   call that the process RSS cannot separate from compilation; then the same
+   with one checkpoint level (chunk = steps), and the smoothed-gradient
+   estimator (``smoothing``, 2 directions: 5 forward runs).
 2. Memory against the number of steps: the compiled temporary size of the
    loss + gradient with one checkpoint per step (chunk = steps, linear) and
    with two-level checkpointing (chunk = sqrt(steps), what ``Experiment``
@@ -60,7 +62,7 @@ def main(argv=None):
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from jaxsph import config, ensemble, objectives
+    from jaxsph import config, ensemble, objectives, smoothing
     from jaxsph.experiment import Experiment, make_experiment
 
     rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
@@ -90,6 +92,17 @@ def main(argv=None):
     print(f"loss + gradient vs forward ({n} particles, {steps} steps, chunk {exp.chunk}): {t_g:.3f} s vs "
           f"{t_f:.3f} s = {t_g / t_f:.2f}x; temporaries {m_g:.1f} vs {m_f:.1f} MiB; "
           f"{n * steps / t_f:.3g} / {n * steps / t_g:.3g} particle-updates/s", flush=True)
+    # the alternatives: one checkpoint level (no chunk recomputation, memory linear in steps), and the
+    # smoothed-gradient estimator (2n + 1 forward runs, no reverse pass; n = 2 directions here)
+    e1 = dataclasses.replace(exp, chunk=steps)
+    t_g1 = _best(vg, start, e1)
+    m_g1 = _temp_mb(jax.jit(jax.value_and_grad(loss)), start, e1)
+    sm = eqx.filter_jit(lambda th, e, key: smoothing.value_and_grad(lambda t: (loss(t, e), None), 0.2, 2)(th, key)[:2])
+    t_sm = _best(sm, start, exp, jax.random.key(0))
+    out["gradient"].update({"one_level_loss_and_grad_s": t_g1, "one_level_ratio": t_g1 / t_f,
+                            "one_level_temp_MiB": m_g1, "smoothed_s": t_sm, "smoothed_ratio": t_sm / t_f})
+    print(f"  one checkpoint level (chunk = {steps}): {t_g1:.3f} s = {t_g1 / t_f:.2f}x, temporaries {m_g1:.1f} MiB; "
+          f"smoothed gradient (5 forward runs): {t_sm:.3f} s = {t_sm / t_f:.2f}x", flush=True)
     rows = []
     for k in args.steps:
         row = {"steps": k}

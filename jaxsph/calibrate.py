@@ -14,9 +14,20 @@ Optimisers: optax ``adam`` (learning rate in theta units, so 0.05 is a ~5 %
 step of a log parameter) or ``lbfgs`` (optax's L-BFGS with its zoom line
 search: several loss evaluations per iteration).
 
-The reference is either a file (``reference.csv``, schema in
-:data:`REFERENCE_COLUMNS`) or a twin: the same experiment at ``truth`` values,
-written to ``DIR/reference.csv`` and read back through the same reader.
+The reference is a file (``reference.csv``, schema in
+:data:`REFERENCE_COLUMNS`), a twin (the same experiment at ``truth`` values,
+written to ``DIR/reference.csv`` and read back through the same reader), or a
+published law (``kind = "law"``, ``law_reference``): an ensemble of impacts at
+the Q/Q*_D of ``q_ratios`` (Q*_D of Benz & Asphaug 1999) whose M_LR/M_tot must
+follow Leinhardt & Stewart (2012) or BA99's linear law; the loss is then the
+mean squared misfit over the members, the ensemble is written to
+``DIR/law_reference.csv`` and ``result.json`` lists the fitted values beside
+the material library's published ones.
+
+Gradients: ``autodiff`` (reverse mode through the run) or ``smoothed``
+(``smoothing``: the gradient of the Gaussian-smoothed loss from 2n + 1 runs),
+for horizons past the onset of chaos in the damage dynamics, where reverse
+mode is exact for the realised trajectory and useless for the trend.
 
 Outputs in DIR: ``config.toml``, ``reference.csv``, ``trajectory.csv`` (one row
 per iteration: loss, each term, each parameter, gradient norm, wall time),
@@ -44,6 +55,7 @@ import optax
 
 from . import __version__
 from . import config as _config
+from . import law_reference, smoothing
 from .io import atomic_write
 from .config import ConfigError, Key, _check_table, _choice, _int_at_least, _positive
 from .experiment import PARAMETERS, Experiment, check_names, make_experiment
@@ -67,6 +79,15 @@ CALIBRATION = {
     "checkpoint_every": Key(1, "", "iterations between checkpoints", _int_at_least(1), (int,)),
     "step_margin": Key(1.5, "", "step capacity of the scan over the steps an adaptive run needs at the config's, "
                        "the start and the truth values (stiffer materials need more steps)", _positive, NUM),
+    "gradient": Key("autodiff", "", "\"autodiff\" (reverse mode through the run) or \"smoothed\" (the gradient "
+                    "of the Gaussian-smoothed loss from 2n + 1 runs, jaxsph.smoothing: for horizons where the "
+                    "damage dynamics are chaotic and reverse mode returns noise)", _choice("autodiff", "smoothed")),
+    "smoothing": Key(0.2, "theta", "smoothed: perturbation scale sigma in the optimisation variables (ln p for "
+                     "log parameters: 0.2 = +-20 %)", _positive, NUM),
+    "directions": Key(0, "", "smoothed: antithetic directions n per gradient (0 = one per parameter)",
+                      _int_at_least(0), (int,)),
+    "seed": Key(0, "", "smoothed: jax.random seed of the directions (iteration i uses fold_in(seed, i))", None,
+                (int,)),
 }
 PARAMETER = {
     "start": Key(None, "SI", "starting value", None, NUM),
@@ -74,16 +95,26 @@ PARAMETER = {
     "upper": Key(None, "SI", "upper bound (default: none)", None, NUM),
     "log": Key(None, "", "optimise ln p (default: true for positive parameters)", None, (bool,)),
 }
-OBJECTIVE = {k: Key(1.0 if k != "largest_remnant" else 0.0, "", f"weight of the {k} misfit", None, NUM)
+# the two largest-body fractions are off by default: early in an impact neither is settled
+OBJECTIVE = {k: Key(0.0 if k.startswith("largest_") else 1.0, "", f"weight of the {k} misfit", None, NUM)
              for k in TERMS}
 REFERENCE = {
-    "kind": Key("twin", "", "\"twin\" (generated at the truth values) or \"file\"", _choice("twin", "file")),
+    "kind": Key("twin", "", "\"twin\" (generated at the truth values), \"file\" (a reference.csv) or \"law\" (a "
+                "published largest-remnant law over an ensemble of impacts, jaxsph.law_reference)",
+                _choice("twin", "file", "law")),
     "truth": Key(None, "SI", "twin: parameter values that generate the reference", None, (dict,)),
     "file": Key(None, "", "file: path of a reference.csv (relative to this file)", None, (str,)),
+    "law": Key("ls2012", "", "law: \"ls2012\" (Leinhardt & Stewart 2012) or \"ba99\" (Benz & Asphaug 1999 "
+               "linear)", _choice("ls2012", "ba99")),
+    "q_ratios": Key([0.5, 1.0, 1.5], "", "law: Q/Q*_D of the ensemble's impacts (Q*_D: Benz & Asphaug 1999 for the "
+                    "target at the run's speed; the projectile radius is set for each)", None, (list,)),
+    "observable": Key("largest_fragment", "", "law: the model's M_LR/M_tot, \"largest_fragment\" (intact, "
+                      "strength regime) or \"largest_remnant\" (bound clump, gravity regime)",
+                      _choice("largest_fragment", "largest_remnant")),
 }
 # reference.csv: one row per bin; lower/upper are the bin in the unit named per observable
 REFERENCE_COLUMNS = ("observable", "lower", "upper", "unit", "value")
-REFERENCE_UNITS = {"largest_remnant": "1", "sfd": "m", "speeds": "m/s", "damage": "1"}
+REFERENCE_UNITS = {"largest_remnant": "1", "largest_fragment": "1", "sfd": "m", "speeds": "m/s", "damage": "1"}
 
 
 class CalibrationError(RuntimeError):
@@ -136,11 +167,22 @@ def loads(text: str, base_dir: str = ".") -> dict:
         if (lo is not None and x0 < lo) or (hi is not None and x0 > hi):
             raise ConfigError(f"{where}: the bounds [{lo}, {hi}] exclude start = {x0!r}")
         cfg["parameters"][name] = p
-    cfg["objective"] = _check_table(obj_raw, OBJECTIVE, "calibration.objective")
-    if not any(w > 0 for w in cfg["objective"].values()):
-        raise ConfigError("calibration.objective: every weight is 0; give at least one positive weight")
+    if cfg["optimizer"] == "lbfgs" and cfg["gradient"] == "smoothed":
+        raise ConfigError("calibration.optimizer = \"lbfgs\": its line search needs exact values and gradients; "
+                          "with gradient = \"smoothed\" use \"adam\"")
     ref = _check_table(ref_raw, REFERENCE, "calibration.reference")
-    if ref["kind"] == "twin":
+    if ref["kind"] == "law" and obj_raw:
+        raise ConfigError("calibration.objective: not used with reference.kind = \"law\" (the loss is the mean "
+                          "squared misfit of reference.observable); remove the table")
+    cfg["objective"] = _check_table(obj_raw, OBJECTIVE, "calibration.objective")
+    if ref["kind"] != "law" and not any(w > 0 for w in cfg["objective"].values()):
+        raise ConfigError("calibration.objective: every weight is 0; give at least one positive weight")
+    if ref["kind"] == "law":
+        q = ref["q_ratios"]
+        if not q or not all(isinstance(v, NUM) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+                            for v in q):
+            raise ConfigError(f"calibration.reference.q_ratios = {q!r}: give a non-empty list of positive numbers")
+    elif ref["kind"] == "twin":
         if not ref["truth"]:
             raise ConfigError("calibration.reference.truth: a twin experiment needs the true parameter values")
         try:
@@ -160,6 +202,11 @@ def loads(text: str, base_dir: str = ".") -> dict:
 
 def run_config(cfg: dict) -> dict:
     """The validated run config of the impact behind a calibration."""
+    return _config.validate(raw_run_config(cfg))
+
+
+def raw_run_config(cfg: dict) -> dict:
+    """The run config (as read, with the particle override) of the impact behind a calibration."""
     run = cfg["run"]
     if run in _config.PRESETS:
         raw = _config.preset(run)
@@ -176,13 +223,13 @@ def run_config(cfg: dict) -> dict:
             raise ConfigError(f"calibration.run = {run!r}: the run config has no bodies")
         bodies[0]["particles"] = int(cfg["particles"])
         bodies[0].pop("spacing", None)
-    return _config.validate(raw)
+    return raw
 
 
 # -- reference files ------------------------------------------------------------------------------
 
 def write_reference(path: str, obs: Observation, values: dict) -> None:
-    rows = [("largest_remnant", "", "", "1", float(values["largest_remnant"]))]
+    rows = [(k, "", "", "1", float(values[k])) for k in ("largest_remnant", "largest_fragment")]
     rows += [("sfd", float(d), "", "m", float(n)) for d, n in zip(obs.sfd_diameters, values["sfd"])]
     for k, edges in (("speeds", obs.speed_edges), ("damage", obs.damage_edges)):
         rows += [(k, float(a), float(b), REFERENCE_UNITS[k], float(h))
@@ -220,8 +267,8 @@ def read_reference(path: str, dtype=jnp.float64) -> tuple[Observation, dict]:
             raise CalibrationError(f"{path}:{n}: lower/upper/value must be numbers, got {r}") from None
         if not math.isfinite(val) or val < 0:
             raise CalibrationError(f"{path}:{n}: value = {val!r} must be finite and >= 0")
-        if k == "largest_remnant" and val > 1:
-            raise CalibrationError(f"{path}:{n}: largest_remnant = {val!r} is a mass fraction in [0, 1]")
+        if k.startswith("largest_") and val > 1:
+            raise CalibrationError(f"{path}:{n}: {k} = {val!r} is a mass fraction in [0, 1]")
         if k in ("sfd", "speeds") and (lo is None or lo <= 0):
             raise CalibrationError(f"{path}:{n}: {k} needs lower > 0 ({REFERENCE_UNITS[k]})")
         if k in ("speeds", "damage") and (lo is None or hi is None or not hi > lo):
@@ -230,8 +277,9 @@ def read_reference(path: str, dtype=jnp.float64) -> tuple[Observation, dict]:
     ref: dict = {}
     defaults = default_observation(1.0, dtype)
     bins = {}
-    if got["largest_remnant"]:
-        ref["largest_remnant"] = jnp.asarray(got["largest_remnant"][0][2], dtype)
+    for k in ("largest_remnant", "largest_fragment"):
+        if got[k]:
+            ref[k] = jnp.asarray(got[k][0][2], dtype)
     if got["sfd"]:
         bins["sfd_diameters"] = jnp.asarray([r[0] for r in got["sfd"]], dtype)
         ref["sfd"] = jnp.asarray([r[2] for r in got["sfd"]], dtype)
@@ -366,38 +414,68 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                 f.write(text)
             with open(os.path.join(out_dir, "calibration.json"), "w", encoding="utf-8") as f:
                 json.dump({"version": __version__, "base_dir": os.path.abspath(cfg["base_dir"])}, f)
-        rcfg = run_config(cfg)
-        log(f"jaxsph {__version__} calibrate: {cfg['optimizer']}, {cfg['iterations']} iterations, parameters "
-            f"{list(cfg['parameters'])}, impact {cfg['run']!r} to t = {cfg['end_time']:g} s")
-        check = [{n: p["start"] for n, p in cfg["parameters"].items()}]
-        if cfg["reference"]["kind"] == "twin":
-            check.append(dict(cfg["reference"]["truth"]))
-        exp = make_experiment(rcfg, end_time=cfg["end_time"], width=cfg["width"], margin=cfg["step_margin"],
-                              check=check, log=log)
-        ref_path = os.path.join(out_dir, "reference.csv")
+        raw_run = raw_run_config(cfg)
+        rcfg = _config.validate(raw_run)
         ref_cfg = cfg["reference"]
-        if ref_cfg["kind"] == "twin" and not (resume and os.path.exists(ref_path)):
-            obs0 = default_observation(exp.target_radius)
-            truth = {k: jnp.asarray(float(v)) for k, v in ref_cfg["truth"].items()}
-            s_true, diag = eqx.filter_jit(Experiment.run)(exp, truth)
-            if bool(diag["bad"]) or bool(diag["shortened"]):
-                raise CalibrationError(f"the twin reference run at {ref_cfg['truth']} did not complete "
-                                       f"(neighbour overflow or step capacity); {diag}")
-            write_reference(ref_path, obs0, eqx.filter_jit(Experiment.observe)(exp, s_true, obs0))
-            log(f"twin reference at {ref_cfg['truth']} written to {ref_path}")
-        elif ref_cfg["kind"] == "file" and not resume:
-            src = ref_cfg["file"]
-            src = src if os.path.isabs(src) else os.path.join(cfg["base_dir"], src)
-            read_reference(src)  # validate before copying
-            with open(src, encoding="utf-8") as f, open(ref_path, "w", encoding="utf-8") as g:
-                g.write(f.read())
-        obs, ref = read_reference(ref_path)
-        tf = make_transform(cfg["parameters"])
-        opt = _optimizer(cfg)
+        law = ref_cfg["kind"] == "law"
+        log(f"jaxsph {__version__} calibrate: {cfg['optimizer']} ({cfg['gradient']} gradients), "
+            f"{cfg['iterations']} iterations, parameters {list(cfg['parameters'])}, impact {cfg['run']!r} to "
+            f"t = {cfg['end_time']:g} s")
+        check = [{n: p["start"] for n, p in cfg["parameters"].items()}]
+        if ref_cfg["kind"] == "twin":
+            check.append(dict(ref_cfg["truth"]))
 
-        def compiled(exp):
-            """(value_and_grad, update) of the loss through ``exp``."""
-            loss = make_loss(exp, obs, ref, cfg["objective"], tf)
+        def experiment(run_cfg):
+            return make_experiment(run_cfg, end_time=cfg["end_time"], width=cfg["width"], margin=cfg["step_margin"],
+                                   check=check, log=log)
+
+        tf = make_transform(cfg["parameters"])
+        ref_path = os.path.join(out_dir, "reference.csv")
+        if law:
+            qs, source = law_reference.qstar(raw_run)
+
+            def build():
+                mem = law_reference.members(raw_run, ref_cfg["q_ratios"], ref_cfg["law"], experiment)
+                return mem, law_reference.make_loss(mem, obs, ref_cfg["observable"], tf)
+
+            exp = None
+            obs = default_observation(float(_law_target_radius(raw_run)))
+            mem, loss = build()
+            log(f"law reference: {law_reference.LAW_NAMES[ref_cfg['law']]} at Q*_D = {qs:.4g} J/kg ({source}); "
+                + "; ".join(f"Q/Q*_D = {m.q:.3f} (r_p = {m.projectile_radius:.4g} m): M_LR/M_tot = {m.target:.3f}"
+                            for m in mem))
+            if not resume:
+                _write_law_reference(os.path.join(out_dir, "law_reference.csv"), mem, ref_cfg["law"])
+            ref = None
+        else:
+            exp = experiment(rcfg)
+            if ref_cfg["kind"] == "twin" and not (resume and os.path.exists(ref_path)):
+                obs0 = default_observation(exp.target_radius)
+                truth = {k: jnp.asarray(float(v)) for k, v in ref_cfg["truth"].items()}
+                s_true, diag = eqx.filter_jit(Experiment.run)(exp, truth)
+                if bool(diag["bad"]) or bool(diag["shortened"]):
+                    raise CalibrationError(f"the twin reference run at {ref_cfg['truth']} did not complete "
+                                           f"(neighbour overflow or step capacity); {diag}")
+                write_reference(ref_path, obs0, eqx.filter_jit(Experiment.observe)(exp, s_true, obs0))
+                log(f"twin reference at {ref_cfg['truth']} written to {ref_path}")
+            elif ref_cfg["kind"] == "file" and not resume:
+                src = ref_cfg["file"]
+                src = src if os.path.isabs(src) else os.path.join(cfg["base_dir"], src)
+                read_reference(src)  # validate before copying
+                with open(src, encoding="utf-8") as f, open(ref_path, "w", encoding="utf-8") as g:
+                    g.write(f.read())
+            obs, ref = read_reference(ref_path)
+
+            def build():
+                return exp, make_loss(exp, obs, ref, cfg["objective"], tf)
+
+            _, loss = build()
+        opt = _optimizer(cfg)
+        n_dir = cfg["directions"] or len(tf.names)
+        key0 = jax.random.key(cfg["seed"])
+
+        def compiled(loss):
+            """(evaluate, update): evaluate(theta, it) -> (val, terms, pred, diag, grad)."""
 
             def scalar_loss(th):
                 # the line search probes unprojected points: keep them in bounds, and make a run that
@@ -412,9 +490,26 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                 # one compiled update: the zoom line search calls the loss (and its gradient) inside
                 update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g,
                                                                         value_fn=scalar_loss))
-            return eqx.filter_jit(jax.value_and_grad(loss, has_aux=True)), update
+            if cfg["gradient"] == "autodiff":
+                vg = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
 
-        value_and_grad, update = compiled(exp)
+                def evaluate(theta, it):
+                    (val, (terms, pred, diag)), grad = vg(theta)
+                    return val, terms, pred, diag, grad
+            else:
+                vg = eqx.filter_jit(smoothing.value_and_grad(lambda th: loss(tf.project(th)), cfg["smoothing"],
+                                                             n_dir))
+
+                def evaluate(theta, it):
+                    (val, (terms, pred, diag)), grad, (_, (_, preds, diags)) = vg(
+                        theta, jax.random.fold_in(key0, it))
+                    # every perturbed run must have completed too
+                    diag = {k: jnp.any(v) for k, v in diags.items()}
+                    pred = dict(pred, overflow=jnp.any(preds["overflow"]))
+                    return val, terms, pred, diag, grad
+            return evaluate, update
+
+        evaluate, update = compiled(loss)
         theta = tf.to_theta({n: jnp.asarray(float(p["start"])) for n, p in cfg["parameters"].items()})
         opt_state = opt.init(theta)
         it0 = 0
@@ -430,7 +525,7 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
         wall0 = time.perf_counter()
         stop = "iterations"
         for it in range(it0, cfg["iterations"]):
-            (val, (terms, pred, diag)), grad = value_and_grad(theta)
+            val, terms, pred, diag, grad = evaluate(theta, it)
             params = tf.to_params(theta)
             incomplete = lambda: bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"])
             if incomplete():
@@ -439,10 +534,17 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                 log(f"  iteration {it}: the run at {_fmt(params)} exceeded the experiment's capacities; "
                     f"re-sizing it")
                 check.append({n: float(v) for n, v in params.items()})
-                exp = make_experiment(rcfg, end_time=cfg["end_time"], width=cfg["width"],
-                                      margin=cfg["step_margin"], check=check, log=log)
-                value_and_grad, update = compiled(exp)
-                (val, (terms, pred, diag)), grad = value_and_grad(theta)
+                if cfg["gradient"] == "smoothed":
+                    # the perturbed points too (any of them may have been the one that broke)
+                    u = smoothing.directions(jax.random.fold_in(key0, it), len(tf.names), n_dir)
+                    for th in smoothing.points(theta, u, cfg["smoothing"])[1:]:
+                        check.append({n: float(v) for n, v in tf.to_params(tf.project(th)).items()})
+                if law:
+                    mem, loss = build()
+                else:
+                    exp, loss = build()
+                evaluate, update = compiled(loss)
+                val, terms, pred, diag, grad = evaluate(theta, it)
             if incomplete():
                 raise CalibrationError(f"iteration {it}: the impact run at {_fmt(params)} did not complete "
                                        f"(neighbour capacity or step capacity exceeded): the parameters left the "
@@ -454,6 +556,10 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             row = {"iteration": it, "loss": float(val), **{f"term_{k}": float(v) for k, v in terms.items()},
                    **{n: float(v) for n, v in params.items()}, "grad_norm": float(jnp.linalg.norm(grad)),
                    "wall_s": time.perf_counter() - wall0}
+            if law:
+                obs_name = ref_cfg["observable"]
+                row.update({f"{obs_name}_{law_reference.term_name(m)}": float(v)
+                            for m, v in zip(mem, pred[obs_name])})
             rows.append(row)
             _write_rows(traj_path, rows)
             log(f"  iter {it:4d}  loss {float(val):.4e}  {_fmt(params)}  |grad| {row['grad_norm']:.3e}  "
@@ -472,20 +578,96 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             if (it + 1) % cfg["checkpoint_every"] == 0:
                 _save_checkpoint(ckpt, it + 1, theta, opt_state, best)
         best_row = min(rows, key=lambda r: r["loss"])
+        exps = [m.experiment for m in mem] if law else [exp]
         result = {"version": __version__, "stop": stop, "iterations": len(rows),
                   "final": rows[-1], "best": best_row, "best_loss": best_row["loss"],
                   "truth": cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None,
-                  "experiment": {"particles": int(exp.state.n), "steps": exp.n_steps, "end_time_s": exp.end_time},
+                  "experiment": [{"particles": int(e.state.n), "steps": e.n_steps, "end_time_s": e.end_time}
+                                 for e in exps],
                   "params": {n: best_row[n] for n in tf.names}}
+        if law:
+            result["published"] = _published(raw_run, tf.names)
+            result["law"] = _law_rows(mem, ref_cfg, rows, best_row)
+            result["qstar_source"] = source
         with open(os.path.join(out_dir, "result.json"), "w", encoding="utf-8") as f:
             json.dump(result, f, indent=2)
-        _plots(out_dir, rows, cfg, exp, obs, ref, tf, tf.to_theta({n: jnp.asarray(v)
-                                                                    for n, v in result["params"].items()}))
+        if law:
+            _plots(out_dir, rows, cfg, None, obs, None, tf, None, published=result["published"])
+            _law_plot(out_dir, result["law"], ref_cfg)
+        else:
+            _plots(out_dir, rows, cfg, exp, obs, ref, tf, tf.to_theta({n: jnp.asarray(v)
+                                                                        for n, v in result["params"].items()}))
         log(f"done: {stop}; best (iteration {best_row['iteration']}, loss {best_row['loss']:.4e}) "
             f"{_fmt(result['params'])}")
         return result
     finally:
         logf.close()
+
+
+def _law_target_radius(raw: dict) -> float:
+    t = [b for b in raw["bodies"] if b.get("name") == raw["impact"].get("target", "target")][0]
+    return float(t["radius"])
+
+
+def _write_law_reference(path, mem, law):
+    """law_reference.csv: the ensemble and the law's M_LR/M_tot per member (SI)."""
+
+    def write(tmp):
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["q_nominal", "q", "projectile_radius_m", "qstar_J_per_kg", "law", "M_LR_over_M_tot"])
+            for m in mem:
+                w.writerow([m.q_nominal, m.q, m.projectile_radius, m.qstar, law, m.target])
+
+    atomic_write(path, write)
+
+
+def _published(raw: dict, names) -> dict:
+    """The material library's values (with their source) of the fitted parameters."""
+    from . import materials as _materials
+
+    t = [b for b in raw["bodies"] if b.get("name") == raw["impact"].get("target", "target")][0]
+    lib = _materials.library()[t["material"]]
+    out = {}
+    for n in names:
+        group, key, unit, _ = PARAMETERS[n]
+        table = lib.get({"eos": "eos"}.get(group, group), {})
+        if key in table:
+            out[n] = {"value": float(table[key]), "unit": unit,
+                      "source": f"jaxsph material library, {t['material']}: {lib.get('source', '')}"}
+            # the published alternatives the library records (e.g. Weibull fits of several papers)
+            sets = {name: float(v[key]) for name, v in table.get("sets", {}).items() if key in v}
+            if sets:
+                out[n]["sets"] = sets
+    return out
+
+
+def _law_rows(mem, ref_cfg, rows, best_row) -> list:
+    k = ref_cfg["observable"]
+    return [{"q_nominal": m.q_nominal, "q": m.q, "projectile_radius_m": m.projectile_radius,
+             "qstar_J_per_kg": m.qstar, "law": m.target,
+             "start": rows[0].get(f"{k}_{law_reference.term_name(m)}"),
+             "best": best_row.get(f"{k}_{law_reference.term_name(m)}")} for m in mem]
+
+
+def _law_plot(out_dir, law_rows, ref_cfg):
+    from .plotting import pyplot
+
+    plt = pyplot()
+    q = np.array([r["q"] for r in law_rows])
+    qq = np.linspace(0.0, max(2.0, 1.2 * q.max()), 200)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(qq, np.clip(np.asarray(law_reference.LAWS[ref_cfg["law"]](qq)), 0, 1), "k-",
+            label=law_reference.LAW_NAMES[ref_cfg["law"]])
+    ax.plot(q, [r["start"] for r in law_rows], "rs", mfc="none", label="model, start")
+    ax.plot(q, [r["best"] for r in law_rows], "bo", label="model, best fit")
+    ax.set_xlabel("Q / Q*_D")
+    ax.set_ylabel(f"M_LR / M_tot ({ref_cfg['observable']})")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fit.png"), dpi=120)
+    plt.close(fig)
 
 
 def _fmt(params: dict) -> str:
@@ -511,16 +693,16 @@ def _read_rows(path):
         return [{k: (int(v) if k == "iteration" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
-def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta):
+def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta, published=None):
     from .plotting import pyplot
 
     plt = pyplot()
     it = [r["iteration"] for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.semilogy(it, [r["loss"] for r in rows], "k-", label="total")
-    for k in TERMS:
-        if f"term_{k}" in rows[0]:
-            ax.semilogy(it, [r[f"term_{k}"] for r in rows], "--", label=k)
+    for k in rows[0]:
+        if k.startswith("term_"):
+            ax.semilogy(it, [r[k] for r in rows], "--", label=k[5:])
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.legend(fontsize=7)
@@ -535,11 +717,16 @@ def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta):
         if truth and n in truth:
             ax.axhline(float(truth[n]), color="r", ls="--", label="truth")
             ax.legend(fontsize=7)
+        elif published and n in published:
+            ax.axhline(float(published[n]["value"]), color="g", ls=":", label="published (library)")
+            ax.legend(fontsize=7)
         ax.set_ylabel(f"{n} [{PARAMETERS[n][2] or '-'}]")
     axes[-1, 0].set_xlabel("iteration")
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "parameters.png"), dpi=120)
     plt.close(fig)
+    if exp is None:
+        return
     s, _ = eqx.filter_jit(Experiment.run)(exp, tf.to_params(theta))
     pred = eqx.filter_jit(Experiment.observe)(exp, s, obs)
     keys = [k for k in ("sfd", "speeds", "damage") if k in ref]

@@ -244,8 +244,9 @@ def _calibrate(args) -> int:
         res = calibrate.calibrate(cfg, text, args.out, progress=not args.quiet)
     print(json.dumps({"out": args.out or args.resume, "stop": res["stop"], "iterations": res["iterations"],
                       "best_loss": res["best_loss"], "parameters": res["params"], "truth": res["truth"],
-                      "files": "trajectory.csv, result.json, reference.csv, checkpoint.npz, loss.png, "
-                               "parameters.png, fit.png"}, indent=2, default=float))
+                      "files": "trajectory.csv, result.json, " + ("law_reference.csv" if "law" in res else
+                                                                   "reference.csv")
+                               + ", checkpoint.npz, loss.png, parameters.png, fit.png"}, indent=2, default=float))
     return 0
 
 
@@ -338,7 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--no-plots", action="store_true", dest="no_plots")
     an.set_defaults(func=_analyze)
 
-    ca = sub.add_parser("calibrate", help="fit material/impact parameters to reference observables (optax)")
+    ca = sub.add_parser("calibrate", help="fit material/impact parameters to reference observables (optax)",
+                        description="Fit material/impact parameters with optax against a twin experiment, a "
+                                    "reference.csv, or a published remnant law over an ensemble of impacts "
+                                    "(calibration/twin-weibull.toml, calibration/ls2012-strength.toml); reverse-"
+                                    "mode or smoothed gradients. Schema: jaxsph.calibrate.")
     ca.add_argument("config", nargs="?", help="a calibration config (see calibration/*.toml)")
     ca.add_argument("--out", help="output directory (trajectory, checkpoint, result, figures)")
     ca.add_argument("--resume", metavar="DIR", help="continue an interrupted calibration from its checkpoint")

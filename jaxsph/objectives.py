@@ -198,7 +198,10 @@ def observe(state, idx: Int[Array, "n k"], obs: Observation, *, rho0: float, ene
     """The observables of a final state (module docstring), given its neighbour list ``idx``.
 
     ``largest_remnant`` M_bound / M_tot (smooth bound clump seeded by the largest
-    geometric fragment); ``sfd`` N(> D_b) of intact fragments (labels linking
+    geometric fragment), the gravity-regime M_LR of Benz & Asphaug (1999);
+    ``largest_fragment`` M_LF / M_tot, the most massive intact fragment (the
+    strength-regime M_LR, where nothing is bound: the largest entry of the SFD
+    masses below, smooth through its members' intact weights); ``sfd`` N(> D_b) of intact fragments (labels linking
     particles with D below ``intact_threshold``, masses weighted by the smooth
     intact weight); ``speeds`` the ejecta (1 - bound weight) mass fraction per
     speed bin relative to the clump; ``damage`` the mass fraction per damage bin;
@@ -213,18 +216,20 @@ def observe(state, idx: Int[Array, "n k"], obs: Observation, *, rho0: float, ene
     # fractured particles are dust, not fragments: only intact particles form SFD entries
     labels = jnp.where(intact, labels, -1)
     masses = fragment_masses(labels, m, intact_weight(D, obs.intact_threshold, obs.intact_width))
+    mt = jnp.sum(m)
     clump = bound_clump(state.x, state.v, m, act, largest_fragment(geometric, m), energy_scale=energy_scale, G=G,
                         iterations=obs.bound_iterations, temperature=obs.bound_temperature)
     return {"largest_remnant": clump.fraction,
+            "largest_fragment": jnp.max(masses) / mt,
             "sfd": cumulative_sfd(masses, rho0, obs.sfd_diameters, obs.sfd_width),
             "speeds": speed_histogram(state.v, m, 1.0 - clump.weight, clump.velocity, obs.speed_edges,
                                       obs.speed_width),
             "damage": damage_histogram(D, m, obs.damage_edges, obs.damage_width),
-            "mean_damage": jnp.sum(m * D) / jnp.sum(m),
+            "mean_damage": jnp.sum(m * D) / mt,
             "fragments": jnp.sum(masses > 0)}
 
 
-TERMS = ("largest_remnant", "sfd", "speeds", "damage")
+TERMS = ("largest_remnant", "largest_fragment", "sfd", "speeds", "damage")
 
 
 HISTOGRAM_FLOOR = 1e-4  # mass fraction below which a histogram bin's misfit saturates
@@ -232,13 +237,14 @@ HISTOGRAM_FLOOR = 1e-4  # mass fraction below which a histogram bin's misfit sat
 
 def loss_terms(pred: dict, ref: dict) -> dict:
     """Dimensionless squared misfits per observable:
-    largest_remnant (f - f_ref)^2; sfd mean_b (ln(1 + N) - ln(1 + N_ref))^2;
+    largest_remnant and largest_fragment (f - f_ref)^2; sfd mean_b (ln(1 + N) - ln(1 + N_ref))^2;
     speeds and damage mean_b (ln(h + f) - ln(h_ref + f))^2 with f =
     ``HISTOGRAM_FLOOR``: histograms span decades, so each bin's misfit is
     relative, and bins holding less than ~1e-4 of the mass do not dominate."""
     out = {}
-    if "largest_remnant" in ref:
-        out["largest_remnant"] = (pred["largest_remnant"] - ref["largest_remnant"]) ** 2
+    for k in ("largest_remnant", "largest_fragment"):
+        if k in ref:
+            out[k] = (pred[k] - ref[k]) ** 2
     if "sfd" in ref:
         out["sfd"] = jnp.mean((jnp.log1p(pred["sfd"]) - jnp.log1p(ref["sfd"])) ** 2)
     for k in ("speeds", "damage"):
