@@ -25,7 +25,7 @@ mean squared misfit over the members, the ensemble is written to
 the material library's published ones.
 
 Gradients: ``autodiff`` (reverse mode through the run) or ``smoothed``
-(``smoothing``: the gradient of the Gaussian-smoothed loss from 2n + 1 runs),
+(``smoothing``: the gradient of the loss averaged over a ball, from 2n + 1 runs),
 for horizons past the onset of chaos in the damage dynamics, where reverse
 mode is exact for the realised trajectory and useless for the trend.
 
@@ -80,8 +80,9 @@ CALIBRATION = {
     "step_margin": Key(1.5, "", "step capacity of the scan over the steps an adaptive run needs at the config's, "
                        "the start and the truth values (stiffer materials need more steps)", _positive, NUM),
     "gradient": Key("autodiff", "", "\"autodiff\" (reverse mode through the run) or \"smoothed\" (the gradient "
-                    "of the Gaussian-smoothed loss from 2n + 1 runs, jaxsph.smoothing: for horizons where the "
-                    "damage dynamics are chaotic and reverse mode returns noise)", _choice("autodiff", "smoothed")),
+                    "of the loss averaged over a ball of radius sigma sqrt(d), d parameters, from 2n + 1 runs, "
+                    "jaxsph.smoothing: for horizons where the damage dynamics are chaotic and reverse mode "
+                    "returns noise)", _choice("autodiff", "smoothed")),
     "smoothing": Key(0.2, "theta", "smoothed: perturbation scale sigma in the optimisation variables (ln p for "
                      "log parameters: 0.2 = +-20 %)", _positive, NUM),
     "directions": Key(0, "", "smoothed: antithetic directions n per gradient (0 = one per parameter)",
@@ -167,6 +168,11 @@ def loads(text: str, base_dir: str = ".") -> dict:
         if (lo is not None and x0 < lo) or (hi is not None and x0 > hi):
             raise ConfigError(f"{where}: the bounds [{lo}, {hi}] exclude start = {x0!r}")
         cfg["parameters"][name] = p
+    if cfg["gradient"] == "autodiff":
+        unused = sorted(k for k in ("smoothing", "directions", "seed") if k in raw)
+        if unused:
+            raise ConfigError(f"calibration.{unused[0]}: only used with gradient = \"smoothed\" (gradient is "
+                              f"\"autodiff\")")
     if cfg["optimizer"] == "lbfgs" and cfg["gradient"] == "smoothed":
         raise ConfigError("calibration.optimizer = \"lbfgs\": its line search needs exact values and gradients; "
                           "with gradient = \"smoothed\" use \"adam\"")
@@ -177,11 +183,19 @@ def loads(text: str, base_dir: str = ".") -> dict:
     cfg["objective"] = _check_table(obj_raw, OBJECTIVE, "calibration.objective")
     if ref["kind"] != "law" and not any(w > 0 for w in cfg["objective"].values()):
         raise ConfigError("calibration.objective: every weight is 0; give at least one positive weight")
+    own = {"law": ("law", "q_ratios", "observable"), "twin": ("truth",), "file": ("file",)}
+    for kind, keys in own.items():
+        stray = [k for k in keys if k in ref_raw and kind != ref["kind"]]
+        if stray:
+            raise ConfigError(f"calibration.reference.{stray[0]}: belongs to kind = \"{kind}\", not to kind = "
+                              f"\"{ref['kind']}\"")
     if ref["kind"] == "law":
         q = ref["q_ratios"]
         if not q or not all(isinstance(v, NUM) and not isinstance(v, bool) and math.isfinite(v) and v > 0
                             for v in q):
             raise ConfigError(f"calibration.reference.q_ratios = {q!r}: give a non-empty list of positive numbers")
+        if len({f"{v:g}" for v in q}) != len(q):
+            raise ConfigError(f"calibration.reference.q_ratios = {q!r}: the values must be distinct")
     elif ref["kind"] == "twin":
         if not ref["truth"]:
             raise ConfigError("calibration.reference.truth: a twin experiment needs the true parameter values")
@@ -466,10 +480,12 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                     g.write(f.read())
             obs, ref = read_reference(ref_path)
 
-            def build():
-                return exp, make_loss(exp, obs, ref, cfg["objective"], tf)
+            def build(e=None):
+                # a fresh experiment (sized at every point in check) unless one is given
+                e = experiment(rcfg) if e is None else e
+                return e, make_loss(e, obs, ref, cfg["objective"], tf)
 
-            _, loss = build()
+            _, loss = build(exp)
         opt = _optimizer(cfg)
         n_dir = cfg["directions"] or len(tf.names)
         key0 = jax.random.key(cfg["seed"])
@@ -554,8 +570,9 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                                        f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last saved iterate (if any) "
                                        f"is in {ckpt}")
             row = {"iteration": it, "loss": float(val), **{f"term_{k}": float(v) for k, v in terms.items()},
-                   **{n: float(v) for n, v in params.items()}, "grad_norm": float(jnp.linalg.norm(grad)),
-                   "wall_s": time.perf_counter() - wall0}
+                   **{n: float(v) for n, v in params.items()},
+                   **{f"grad_{n}": float(g) for n, g in zip(tf.names, grad)},  # d loss / d theta_n
+                   "grad_norm": float(jnp.linalg.norm(grad)), "wall_s": time.perf_counter() - wall0}
             if law:
                 obs_name = ref_cfg["observable"]
                 row.update({f"{obs_name}_{law_reference.term_name(m)}": float(v)
@@ -578,12 +595,12 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             if (it + 1) % cfg["checkpoint_every"] == 0:
                 _save_checkpoint(ckpt, it + 1, theta, opt_state, best)
         best_row = min(rows, key=lambda r: r["loss"])
-        exps = [m.experiment for m in mem] if law else [exp]
+        sizes = [{"particles": int(e.state.n), "steps": e.n_steps, "end_time_s": e.end_time}
+                 for e in ([m.experiment for m in mem] if law else [exp])]
         result = {"version": __version__, "stop": stop, "iterations": len(rows),
                   "final": rows[-1], "best": best_row, "best_loss": best_row["loss"],
                   "truth": cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None,
-                  "experiment": [{"particles": int(e.state.n), "steps": e.n_steps, "end_time_s": e.end_time}
-                                 for e in exps],
+                  "experiment": sizes if law else sizes[0],  # law: one per member
                   "params": {n: best_row[n] for n in tf.names}}
         if law:
             result["published"] = _published(raw_run, tf.names)

@@ -11,8 +11,9 @@ holds the model to:
 * members: one impact per ratio q in ``q_ratios``, the run config's target,
   speed and angle, the projectile radius chosen so that Q/Q*_D = q
   (r_p = R_t (2 q Q*_D rho_t / (rho_p v^2))^(1/3));
-* each member's target value: the law at the q its *particles* realise
-  (lattice masses differ from the sphere's by a few per cent);
+* each member's target value: the law at the q its particles realise
+  (``scenario`` scales the particle masses to the sphere's, so this equals
+  the requested q; computed from the particles as a safeguard);
 * the loss: mean over members of (f_i - law(q_i))^2, f the observable --
   ``largest_fragment`` (the most massive intact fragment, the strength-regime
   M_LR, for targets where gravity binds nothing) or ``largest_remnant`` (the
@@ -71,7 +72,10 @@ def _bodies(raw: dict):
 def qstar(raw: dict) -> tuple[float, str]:
     """(Q*_D [J/kg], its source) of the run config's target at its impact speed."""
     t, _ = _bodies(raw)
-    law = energetics.qstar_law(t["material"], float(raw["impact"]["speed"]))
+    try:
+        law = energetics.qstar_law(t["material"], float(raw["impact"]["speed"]))
+    except ValueError as e:
+        raise _config.ConfigError(f"calibration.reference.kind = \"law\": {e}") from None
     rho = float(_materials.library()[t["material"]]["rho0"])
     return float(law(float(t["radius"]), rho)), (f"Benz & Asphaug 1999 {t['material']} at "
                                                  f"{law.speed / 1e3:g} km/s ({law.status})")

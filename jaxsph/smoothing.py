@@ -6,23 +6,26 @@ afford (BENCHMARKS.md, "Gradients through the fragmentation phase"): the
 loss is a smooth trend plus a rough, deterministic ripple, and reverse mode
 returns the ripple's derivative (1e4-1e15) rather than the trend's.  This is
 the failure Metz et al. (2021, "Gradients are not all you need") describe for
-chaotic unrolled systems, and their remedy is used here: differentiate the
-Gaussian-smoothed loss
-
-    L_sigma(theta) = E_eps[ L(theta + sigma eps) ],   eps ~ N(0, I_d),
-
-whose gradient exists whatever the ripple is.  The estimator is antithetic
-and orthogonal (Choromanski et al. 2018, "Structured evolution with compact
+chaotic unrolled systems, and their remedy is used here: differentiate a
+*smoothed* loss, the loss averaged over a neighbourhood of theta, whose
+gradient exists whatever the ripple is.  The estimator is antithetic and
+orthogonal (Choromanski et al. 2018, "Structured evolution with compact
 architectures"): ``n`` directions u_i, orthonormal (n <= d; blocks of d
-otherwise), each scaled to the length sqrt(d) of a typical Gaussian sample,
+otherwise), each of the fixed length sqrt(d) (the typical length of a
+Gaussian sample, so the perturbations have the second moment of
+sigma N(0, I_d)),
 
     g = (1 / n) sum_i [L(theta + sigma u_i) - L(theta - sigma u_i)] / (2 sigma) u_i.
 
-With n = d it is a central difference of step sigma sqrt(d) along a random
-rotation of the axes: exact for a quadratic loss, and for a rough loss the
-gradient of the loss averaged over that scale.  A fresh rotation every
-iteration (``jax.random.fold_in`` of the iteration into the key) keeps the
-optimiser from riding one fixed ripple.  Cost: 2n + 1 loss evaluations per
+Averaged over the random rotation this is the gradient of L averaged over
+the ball of radius sigma sqrt(d) (a close relative of the Gaussian smoothing
+E[L(theta + sigma eps)], which chi-distributed lengths would give, at the
+price of more variance).  With n = d it is a central difference of step
+sigma sqrt(d) along a random rotation of the axes: exact for a quadratic
+loss.  In one dimension it is the plain central difference of step sigma
+and the rotation does nothing; in more, a fresh rotation every iteration
+(``jax.random.fold_in`` of the iteration into the key) keeps the optimiser
+from riding one fixed ripple.  Cost: 2n + 1 loss evaluations per
 gradient (the centre is evaluated for the reported loss), no reverse pass.
 ``sigma`` is in the optimisation variables theta (ln p for log parameters, so
 0.2 is a +-20 % perturbation); it sets the scale below which structure of the
@@ -62,7 +65,8 @@ def estimate(values: Float[Array, " m"], u: Float[Array, "n d"], sigma: float) -
 
 
 def value_and_grad(fun, sigma: float, n: int):
-    """``(theta, key) -> ((fun(theta), aux), g)`` with g the smoothed-gradient estimate.
+    """``(theta, key) -> ((fun(theta), aux), g, (values, auxes))``: g the smoothed-gradient
+    estimate, and the loss and aux at every :func:`points` row (to check each run).
 
     ``fun(theta) -> (value, aux)`` as for ``jax.value_and_grad(..., has_aux=True)``;
     the 2n + 1 evaluations run one after another in one ``lax.map`` (on a CPU,

@@ -125,6 +125,12 @@ observable = "largest_fragment"
     (("smoothing = 0.3", "smoothing = 0"), "calibration.smoothing = 0"),
     (("[calibration.reference]", "[calibration.objective]\nsfd = 1.0\n\n[calibration.reference]"),
      "calibration.objective: not used with reference.kind"),
+    (("q_ratios = [0.5, 1.5]", "q_ratios = [0.5, 1.5, 0.5]"), "the values must be distinct"),
+    (("kind = \"law\"", "kind = \"law\"\ntruth = { weibull_k = 1e35 }"),
+     "calibration.reference.truth: belongs to kind = \"twin\""),
+    (("kind = \"law\"", "kind = \"twin\"\ntruth = { weibull_k = 1e35 }"),
+     "calibration.reference.law: belongs to kind = \"law\""),
+    (("gradient = \"smoothed\"", "gradient = \"autodiff\""), "calibration.smoothing: only used with gradient"),
 ])
 def test_law_config_errors_name_the_key(edit, match):
     with pytest.raises(ConfigError, match=match):
@@ -145,14 +151,20 @@ def test_law_fit_end_to_end(tmp_path):
         assert all(0 <= v <= 1 for v in f)
         mis = ((f[0] - 0.75) ** 2 + (f[1] - 0.25) ** 2) / 2  # the loss is the mean squared misfit to LS2012
         assert r["loss"] == pytest.approx(mis, rel=1e-9)
-    # the iterate moved by Adam's first step (learning rate 0.3 in ln k), in the direction of -grad
-    assert abs(math.log(rows[1]["weibull_k"] / 4e35)) == pytest.approx(0.3, rel=1e-6)
+    # Adam's first step in ln k: bias-corrected moments of one gradient give -lr g / (|g| + eps),
+    # a step of the learning rate against the gradient's sign (|g| ~ 3e-4 here, so eps = 1e-8 shortens
+    # it by ~3e-5; 1e-4 leaves room for optax's arithmetic, the sign is what is asserted)
+    step = math.log(rows[1]["weibull_k"] / 4e35)
+    g = rows[0]["grad_weibull_k"]
+    assert g != 0
+    assert step == pytest.approx(-0.3 * math.copysign(1.0, g), rel=1e-4)
     with open(os.path.join(out, "result.json")) as f:
         result = json.load(f)
     assert result["published"]["weibull_k"]["value"] == 4e35
     assert result["published"]["weibull_k"]["sets"]["ba94_nakamura"] == 5e34
     assert [round(r["q"], 6) for r in result["law"]] == [0.5, 1.5]
     assert [r["law"] for r in result["law"]] == pytest.approx([0.75, 0.25])
+    assert [e["particles"] for e in result["experiment"]] == [result["experiment"][0]["particles"]] * 2
     for name in ("law_reference.csv", "fit.png", "loss.png", "parameters.png", "checkpoint.npz"):
         assert os.path.exists(os.path.join(out, name)), name
     assert res["params"]["weibull_k"] == pytest.approx(min(rows, key=lambda r: r["loss"])["weibull_k"])
