@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import h5py
+import pytest
 
 from jaxsph.cli import main
 
@@ -23,6 +24,7 @@ def test_materials_listing(capsys):
     assert "basalt" in out and "tillotson" in out and "source" in out
 
 
+@pytest.mark.slow  # 38 s; `verify bar` keeps the CLI verify path in the default run
 def test_verify_sod_writes_snapshots(tmp_path):
     out = tmp_path / "sod"
     res = subprocess.run([sys.executable, "-m", "jaxsph.cli", "verify", "sod", "--dx", "0.05", "--out", str(out),

@@ -240,7 +240,8 @@ def test_bound_mass_keeps_slow_and_drops_fast():
     assert mb == pytest.approx(180e12)
 
 
-@pytest.mark.parametrize("kind", ["direct", "mesh"])
+# direct (56 s) is slow; mesh keeps self-gravity in the default run
+@pytest.mark.parametrize("kind", [pytest.param("direct", marks=pytest.mark.slow), "mesh"])
 def test_run_with_self_gravity(kind, tmp_path):
     # two small bodies at rest 1.6 km apart fall towards each other: the run's diagnostics
     # carry the gravitational energy and the total stays constant to the step error

@@ -49,6 +49,7 @@ def test_sedov_similarity_constant():
     assert sedov_solution.xi0(1.4) == pytest.approx(1.033, abs=2e-3)
 
 
+@pytest.mark.slow  # 116 s on 2 cores; the Sod test keeps a hydro verification in the default run
 def test_sedov_shock_radius(tmp_path):
     r = run_sedov(20, out_dir=str(tmp_path), progress=False)
     assert abs(r["rel_error_front"]) < 0.05, r

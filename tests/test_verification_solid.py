@@ -28,6 +28,7 @@ def test_rod_p_wave_speed(tmp_path):
     assert len(r["snapshots"]) == 2
 
 
+@pytest.mark.slow  # 61 s; the rigid-rotation Jaumann test (test_solid) stays in the default run
 def test_rotating_sphere_objectivity_and_angular_momentum(tmp_path):
     import h5py
 
