@@ -622,7 +622,7 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
 
 
 def _law_target_radius(raw: dict) -> float:
-    t = [b for b in raw["bodies"] if b.get("name") == raw["impact"].get("target", "target")][0]
+    t, _ = law_reference._bodies(raw)
     return float(t["radius"])
 
 
@@ -643,7 +643,7 @@ def _published(raw: dict, names) -> dict:
     """The material library's values (with their source) of the fitted parameters."""
     from . import materials as _materials
 
-    t = [b for b in raw["bodies"] if b.get("name") == raw["impact"].get("target", "target")][0]
+    t, _ = law_reference._bodies(raw)
     lib = _materials.library()[t["material"]]
     out = {}
     for n in names:
