@@ -9,7 +9,7 @@
    programs' temporary buffers (XLA ``memory_analysis``), the peak memory of a
    call that the process RSS cannot separate from compilation; then the same
    with one checkpoint level (chunk = steps), and the smoothed-gradient
-   estimator (``smoothing``, 2 directions: 5 forward runs).
+   estimator (``estimators``, 2 directions: 5 forward runs).
 2. Memory against the number of steps: the compiled temporary size of the
    loss + gradient with one checkpoint per step (chunk = steps, linear) and
    with two-level checkpointing (chunk = sqrt(steps), what ``Experiment``
@@ -62,8 +62,9 @@ def main(argv=None):
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from jaxsph import config, ensemble, objectives, smoothing
-    from jaxsph.experiment import Experiment, make_experiment
+    from jaxsph.impact import config
+    from jaxsph.fit import ensemble, estimators, objectives
+    from jaxsph.fit.experiment import Experiment, make_experiment
 
     rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     out = {"device": str(jax.devices()[0]), "platform": jax.devices()[0].platform}
@@ -97,7 +98,7 @@ def main(argv=None):
     e1 = dataclasses.replace(exp, chunk=steps)
     t_g1 = _best(vg, start, e1)
     m_g1 = _temp_mb(jax.jit(jax.value_and_grad(loss)), start, e1)
-    sm = eqx.filter_jit(lambda th, e, key: smoothing.value_and_grad(lambda t: (loss(t, e), None), 0.2, 2)(th, key)[:2])
+    sm = eqx.filter_jit(lambda th, e, key: estimators.value_and_grad(lambda t: (loss(t, e), None), 0.2, 2)(th, key)[:2])
     t_sm = _best(sm, start, exp, jax.random.key(0))
     out["gradient"].update({"one_level_loss_and_grad_s": t_g1, "one_level_ratio": t_g1 / t_f,
                             "one_level_temp_MiB": m_g1, "smoothed_s": t_sm, "smoothed_ratio": t_sm / t_f})

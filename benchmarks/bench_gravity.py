@@ -33,8 +33,9 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", args.x64)
     import numpy as np
 
-    from jaxsph import gravity, scenario, tree
-    from jaxsph.materials import MaterialSet, material
+    from jaxsph import gravity as gravity, tree
+    from jaxsph.impact import scenario
+    from jaxsph.materials.library import MaterialSet, material
 
     mats = MaterialSet((material("basalt"),))
     for n in args.n:

@@ -44,11 +44,11 @@ def run_one(n: int, x64: bool, jaxmd: bool, steps: int, cpc: int = 1, skin: floa
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxsph import neighbors
-    from jaxsph.equations import Hydro, TimeStepCriteria
-    from jaxsph.integrate import PredictorCorrector
-    from jaxsph.materials import MaterialSet, gas
-    from jaxsph.simulate import advance
+    from jaxsph.sph import neighbors
+    from jaxsph.sph.equations import Hydro, TimeStepCriteria
+    from jaxsph.sph.integrate import PredictorCorrector
+    from jaxsph.materials.library import MaterialSet, gas
+    from jaxsph.sph.simulate import advance
     from jaxsph.space import periodic_box
     from jaxsph.state import make_state
 
@@ -66,8 +66,8 @@ def run_one(n: int, x64: bool, jaxmd: bool, steps: int, cpc: int = 1, skin: floa
     if kind == "solid":
         import dataclasses
 
-        from jaxsph import fracture, solid
-        from jaxsph.materials import elastic_solid
+        from jaxsph.solids import fracture, solid
+        from jaxsph.materials.library import elastic_solid
 
         mats = MaterialSet((elastic_solid(1.0, 0.5, 1.0, yield_stress=1e-2, weibull_k=1e8 / n, weibull_m=9.0),))
         S = rng.normal(0, 1e-3, (n, 3, 3))

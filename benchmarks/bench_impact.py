@@ -6,7 +6,7 @@ particle-updates per second and peak memory (issue 4).
 
 The run is ``jaxsph run --preset seed-1km`` with the given overrides (the
 default end is the preset's automatic criterion: damage settled, see
-jaxsph.runner).  Particle-updates per second = particles x steps / wall time
+jaxsph.impact.runner).  Particle-updates per second = particles x steps / wall time
 of the stepping (compilation included, as a user sees it; the first
 segment's compile time is printed separately).  Peak memory is the process's
 maximum resident set size.
@@ -23,7 +23,7 @@ import tempfile
 import time
 import tomllib
 
-from jaxsph import config, runner
+from jaxsph.impact import config, runner
 
 
 def main(argv=None):
@@ -67,9 +67,10 @@ def main(argv=None):
               "stress_limit": args.stress_limit, "overrides": args.set,
               "largest_remnant_fof_fraction": None, "bound_mass_fraction": None, "machine": f"{platform.node()} {platform.processor()} "
                                                           f"{os.cpu_count()} cores", "out": out}
-    from jaxsph import analysis
+    from jaxsph.impact.model import run_inputs
+    from jaxsph.post import analysis
 
-    summ = analysis.analyze_run(out, plots=False)
+    summ = analysis.analyze_run(out, **run_inputs(out), plots=False)
     result["largest_remnant_fof_fraction"] = summ["largest_remnant_fof_fraction"]
     result["bound_mass_fraction"] = summ["bound_mass_fraction"]
     result["n_fragments"] = summ["n_fragments"]

@@ -41,7 +41,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     dirs = list(args.reuse)
     if args.particles:
-        from jaxsph import config, pipeline
+        from jaxsph.impact import config, pipeline
 
         for n in args.particles:
             d = os.path.join(args.out, f"{args.preset}-{n}")

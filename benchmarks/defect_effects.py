@@ -36,7 +36,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     import jaxsph
-    from jaxsph import analysis, config, fragments, runner
+    from jaxsph.post import analysis, fragments
+    from jaxsph import io
+    from jaxsph.impact import config, runner
+    from jaxsph.impact import model as impact_model
 
     raw = config.preset(args.preset, args.particles)
     raw["run"].update({"end_time": args.end_time, "output_interval": args.end_time})
@@ -46,8 +49,8 @@ def main(argv=None) -> int:
         wall = time.perf_counter()
         res = runner.run(cfg, text, out, progress=False)
         wall = time.perf_counter() - wall
-        last = runner.snapshots(out)[-1]
-        a = analysis.analyze_snapshot(last)
+        last = io.snapshots(out)[-1]
+        a = analysis.analyze_snapshot(last, **impact_model.snapshot_inputs(last))
     st = a["state"]
     act = st["active"]
     m = st["m"][act]

@@ -46,7 +46,7 @@ NAME_RE = re.compile(r"(Basalt_\d+_\d+_\d+\.\d)(?!\d)")
 
 
 def reference_runs() -> dict:
-    from jaxsph.pipeline import REFERENCE
+    from jaxsph.impact.pipeline import REFERENCE
 
     with open(os.path.join(REFERENCE, "collision-sfd-digitized.json"), encoding="utf-8") as f:
         runs = json.load(f)["durda2007_sfd"]["runs"]

@@ -91,7 +91,8 @@ def main(argv=None):
     if args.radii:
         import jax
 
-        from jaxsph import config, qstar
+        from jaxsph.impact import config
+        from jaxsph.fit import qstar
 
         jax.config.update("jax_enable_x64", True)
         for v in args.speeds:
@@ -109,7 +110,7 @@ def main(argv=None):
     points = [p for d in dirs for p in _points(d)]
     with open(os.path.join(args.out, "campaign.json"), "w", encoding="utf-8") as f:
         json.dump(points, f, indent=2)
-    from jaxsph import qstar
+    from jaxsph.fit import qstar
 
     qstar.plot(args.out, args.material, [p for p in points if "error" not in p])
     _resolution_plot(args.out, points)

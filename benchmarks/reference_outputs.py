@@ -2,23 +2,28 @@
 
     python benchmarks/reference_outputs.py record DIR     # run the four jobs into DIR
     python benchmarks/reference_outputs.py compare A B    # every number in A equals B exactly (exit 1 if not)
+    python benchmarks/reference_outputs.py record DIR --jobs calibrate   # a subset of the jobs
+    python benchmarks/reference_outputs.py compare A B --rename largest_fragment=largest_intact   # a renamed column
 
 The jobs go through the ``jaxsph`` command line, whose interface a refactoring of the package keeps, so the
 same script runs on the code before and after it (record the "before" tree from a git worktree):
 
 1. ``impact``: the seed preset (1 km basalt target, 37 m projectile, 5 km/s, 45 deg) at 2 000 target
-   particles, fragmentation phase to 0.1 s with outputs every 0.05 s, handoff, then a 1 000 s N-body run
+   particles, fragmentation phase to 0.1 s with outputs every 0.05 s, handoff, then a 100 s N-body run
    (tree gravity, perfect merging) and the analysis: snapshots of both phases, diagnostics, outcome;
 2. ``calibrate``: one L-BFGS iteration of ``calibration/twin-weibull.toml`` at 60 particles to 0.05 s
    (twin generation, reverse-mode gradient, checkpoint, trajectory);
 3. ``ensemble``: the seed preset at 300 particles, angles 30 and 60 deg, to 0.05 s;
-4. ``reaccumulate``: the N-body phase alone, rerun from job 1's handoff file for 100 s.
+4. ``reaccumulate``: the N-body phase alone, rerun from job 1's handoff file for 20 s.
 
 XLA runs single-threaded so that reductions keep one order (the multi-threaded CPU backend may split a sum
 differently from run to run). ``compare`` reads every HDF5 dataset and attribute, every CSV cell and every
 JSON value of A and B and requires exact equality (NaN equal to NaN); it skips only what measures the machine
 or names the software: wall-clock times, dates, versions, host names and the paths of the two directories.
-Runtime about 6 minutes on 2 cores.
+A snapshot's ``config`` attribute is compared by its TOML values (its comments document the keys and may
+name modules that moved).
+``--rename OLD=NEW`` lets a deliberate renaming (a column, a key) through: NEW in B counts as OLD in A.
+Runtime 12-20 minutes on 2 cores, most of it compiling the N-body step at growing collision capacities.
 """
 
 from __future__ import annotations
@@ -64,27 +69,31 @@ def _seed_config(out: Path, particles: int, end_time: float) -> Path:
     return path
 
 
-def record(out: Path) -> None:
+JOBS = ("impact", "calibrate", "ensemble")  # impact includes the reaccumulate rerun of its handoff
+
+
+def record(out: Path, jobs=JOBS) -> None:
     out.mkdir(parents=True, exist_ok=False)
-    cfg = _seed_config(out, 2000, 0.1)
-    _jaxsph("impact", str(cfg), "--out", str(out / "impact"), "--nbody-end-time", "1000", "--quiet", cwd=out)
-    handoff = sorted((out / "impact").rglob("*.handoff.h5"))
-    assert handoff, "impact wrote no handoff file"
-    _jaxsph("reaccumulate", str(handoff[0]), "--out", str(out / "reaccumulate"), "--config",
-            str(_nbody_config(out, cfg, 100.0)), "--quiet", cwd=out)
-
-    cal = tomllib.loads((REPO / "calibration" / "twin-weibull.toml").read_text())
-    run_cfg = (REPO / "calibration" / cal["calibration"]["run"]).read_text()
-    (out / cal["calibration"]["run"]).write_text(run_cfg)
-    text = (REPO / "calibration" / "twin-weibull.toml").read_text()
-    text = re.sub(r"(?m)^particles = \d+", "particles = 60", text, count=1)
-    text = re.sub(r"(?m)^end_time = [0-9.]+", "end_time = 0.05", text, count=1)
-    text = re.sub(r"(?m)^iterations = \d+", "iterations = 1", text, count=1)
-    (out / "calibration.toml").write_text(text)
-    _jaxsph("calibrate", str(out / "calibration.toml"), "--out", str(out / "calibrate"), "--quiet", cwd=out)
-
-    _jaxsph("ensemble", "--preset", "seed-1km", "--particles", "300", "--angles", "30,60", "--end-time", "0.05",
-            "--out", str(out / "ensemble"), "--quiet", cwd=out)
+    if "impact" in jobs:
+        cfg = _seed_config(out, 2000, 0.1)
+        _jaxsph("impact", str(cfg), "--out", str(out / "impact"), "--nbody-end-time", "100", "--quiet", cwd=out)
+        handoff = sorted((out / "impact").rglob("*.handoff.h5"))
+        assert handoff, "impact wrote no handoff file"
+        _jaxsph("reaccumulate", str(handoff[0]), "--out", str(out / "reaccumulate"), "--config",
+                str(_nbody_config(out, cfg, 20.0)), "--quiet", cwd=out)
+    if "calibrate" in jobs:
+        cal = tomllib.loads((REPO / "calibration" / "twin-weibull.toml").read_text())
+        run_cfg = (REPO / "calibration" / cal["calibration"]["run"]).read_text()
+        (out / cal["calibration"]["run"]).write_text(run_cfg)
+        text = (REPO / "calibration" / "twin-weibull.toml").read_text()
+        text = re.sub(r"(?m)^particles = \d+", "particles = 60", text, count=1)
+        text = re.sub(r"(?m)^end_time = [0-9.]+", "end_time = 0.05", text, count=1)
+        text = re.sub(r"(?m)^iterations = \d+", "iterations = 1", text, count=1)
+        (out / "calibration.toml").write_text(text)
+        _jaxsph("calibrate", str(out / "calibration.toml"), "--out", str(out / "calibrate"), "--quiet", cwd=out)
+    if "ensemble" in jobs:
+        _jaxsph("ensemble", "--preset", "seed-1km", "--particles", "300", "--angles", "30,60", "--end-time", "0.05",
+                "--out", str(out / "ensemble"), "--quiet", cwd=out)
 
 
 def _nbody_config(out: Path, cfg: Path, end_time: float) -> Path:
@@ -105,6 +114,10 @@ def _same(a, b) -> bool:
     return bool(np.array_equal(a, b))
 
 
+def _as_text(v) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
 def _compare_h5(a: Path, b: Path, rel: str, errors: list[str]) -> None:
     with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
         names_a, names_b = [], []
@@ -121,14 +134,29 @@ def _compare_h5(a: Path, b: Path, rel: str, errors: list[str]) -> None:
                     continue
                 if key not in oa.attrs or key not in ob.attrs:
                     errors.append(f"{rel}:{name}@{key}: present on one side only")
-                elif key == "config":
-                    _compare_json(json.loads(oa.attrs[key]), json.loads(ob.attrs[key]), f"{rel}:{name}@config",
-                                  errors)
+                elif key == "config":  # the run's TOML: its values, not the comments (which name modules)
+                    ca, cb = (_as_text(o.attrs[key]) for o in (oa, ob))
+                    _compare_json(tomllib.loads(ca) if ca else {}, tomllib.loads(cb) if cb else {},
+                                  f"{rel}:{name}@config", errors)
+                elif all(_as_text(o.attrs[key]).startswith("{") for o in (oa, ob)):  # a JSON record
+                    _compare_json(json.loads(_as_text(oa.attrs[key])), json.loads(_as_text(ob.attrs[key])),
+                                  f"{rel}:{name}@{key}", errors)
                 elif not _same(oa.attrs[key], ob.attrs[key]):
                     errors.append(f"{rel}:{name}@{key}: {oa.attrs[key]!r} != {ob.attrs[key]!r}")
 
 
+_RENAMES: dict[str, str] = {}  # names in B -> the same thing's name in A (--rename OLD=NEW)
+
+
+def _renamed(s: str) -> str:
+    for new, old in _RENAMES.items():
+        s = s.replace(new, old)
+    return s
+
+
 def _compare_json(a, b, where: str, errors: list[str]) -> None:
+    if isinstance(b, dict) and _RENAMES:
+        b = {_renamed(k): v for k, v in b.items()}
     if isinstance(a, dict) and isinstance(b, dict):
         for key in sorted(set(a) | set(b)):
             if VOLATILE.search(str(key)):
@@ -144,15 +172,15 @@ def _compare_json(a, b, where: str, errors: list[str]) -> None:
             _compare_json(x, y, f"{where}[{i}]", errors)
     elif isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return
-    elif isinstance(a, str) and isinstance(b, str) and ("/" in a or "\\" in a):
-        return  # a path: the two records live in different directories
+    elif isinstance(a, str) and isinstance(b, str) and _ROOTS and _unrooted(a, _ROOTS[0]) == _unrooted(b, _ROOTS[1]):
+        return  # equal up to the record's own directory (paths inside the two records)
     elif a != b or type(a) is not type(b):
         errors.append(f"{where}: {a!r} != {b!r}")
 
 
 def _compare_csv(a: Path, b: Path, rel: str, errors: list[str]) -> None:
     ra = list(csv.reader(a.open()))
-    rb = list(csv.reader(b.open()))
+    rb = [[_renamed(c) for c in row] for row in csv.reader(b.open())]
     if not ra or not rb or ra[0] != rb[0] or len(ra) != len(rb):
         errors.append(f"{rel}: header or row count differs")
         return
@@ -162,8 +190,16 @@ def _compare_csv(a: Path, b: Path, rel: str, errors: list[str]) -> None:
             errors.append(f"{rel}: line {n} differs")
 
 
+_ROOTS: list[Path] = []  # the two directories being compared, as their paths appear in the files
+
+
+def _unrooted(s: str, root: Path) -> str:
+    return s.replace(str(root), "<dir>").replace(str(root.parent), "<parent>")
+
+
 def compare(a: Path, b: Path) -> list[str]:
     errors: list[str] = []
+    _ROOTS[:] = [a.resolve(), b.resolve()]
     files_a = {p.relative_to(a) for p in a.rglob("*") if p.is_file()}
     files_b = {p.relative_to(b) for p in b.rglob("*") if p.is_file()}
     data = {".h5", ".csv", ".json"}
@@ -194,16 +230,28 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("record")
     r.add_argument("out", type=Path)
+    r.add_argument("--jobs", default=",".join(JOBS), help=f"comma-separated subset of {','.join(JOBS)}")
     c = sub.add_parser("compare")
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
+    c.add_argument("--rename", action="append", default=[], metavar="OLD=NEW",
+                   help="a name that a deliberate renaming changed (column, key or CSV cell): NEW in B is OLD in A")
     args = p.parse_args(argv)
     if args.cmd == "record":
-        record(args.out.resolve())
+        jobs = args.jobs.split(",")
+        bad = [j for j in jobs if j not in JOBS]
+        if bad:
+            p.error(f"--jobs: unknown {bad}; choose from {list(JOBS)}")
+        record(args.out.resolve(), jobs)
         return 0
+    for r in args.rename:
+        old, _, new = r.partition("=")
+        if not old or not new:
+            p.error(f"--rename {r!r}: give OLD=NEW")
+        _RENAMES[new] = old
     errors = compare(args.a, args.b)
     for e in errors[:50]:
-        print("  " + e)
+        print("  " + (e if len(e) < 300 else e[:300] + " ..."))
     return 1 if errors else 0
 
 

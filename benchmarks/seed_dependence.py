@@ -61,7 +61,8 @@ def _snapshot_times(paths):
 def fragmentation(preset, n, sph_end, times, out_dir, sph_dir=None):
     """The SPH run to sph_end with snapshots at ``times``; reused (or resumed) if present.
     ``sph_dir``: take that run's snapshots as they are (it may still be running)."""
-    from jaxsph import config, runner
+    from jaxsph import io
+    from jaxsph.impact import config, runner
 
     if sph_dir:
         d = sph_dir
@@ -81,7 +82,7 @@ def fragmentation(preset, n, sph_end, times, out_dir, sph_dir=None):
     if sph_dir:
         pass
     elif os.path.exists(os.path.join(d, "config.toml")):
-        snaps = _snapshot_times(runner.snapshots(d, name))
+        snaps = _snapshot_times(io.snapshots(d, name))
         if max(snaps.values()) >= sph_end * (1 - 1e-9):
             _err(f"N = {n}: reusing the fragmentation run {d}")
         else:
@@ -100,7 +101,7 @@ def fragmentation(preset, n, sph_end, times, out_dir, sph_dir=None):
         with open(os.path.join(d, "diagnostics.csv"), encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
         wall = float(rows[-1]["wall_s"])
-    snaps = _snapshot_times(runner.snapshots(d, name))
+    snaps = _snapshot_times(io.snapshots(d, name))
     with open(os.path.join(d, "run.json"), encoding="utf-8") as f:
         info = json.load(f)
     _err(f"N = {n}: fragmentation phase {wall:.0f} s wall")
@@ -113,21 +114,24 @@ def nbody(cfg, text, snap, variant, nbody_end, run_dir, info, spacing):
 
     import jax
 
-    from jaxsph import config as _config
-    from jaxsph import handoff, pipeline, runner
-    from jaxsph import reaccumulation as ra
+    from jaxsph.impact import config as _config
+    from jaxsph.nbody import handoff
+    from jaxsph.impact import pipeline
+    from jaxsph.impact import model as impact_model
+    from jaxsph.nbody import reaccumulation as ra
 
     cfg = copy.deepcopy(cfg)
     rc = cfg["reaccumulation"]
     rc.update(VARIANTS[variant])
     rc["end_time"] = float(nbody_end)
     jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
-    s, hinfo = handoff.from_snapshot(snap, keep_intact=rc["keep_intact"], intact_damage=rc["intact_damage"],
+    inputs = impact_model.snapshot_inputs(snap)
+    s, hinfo = handoff.from_snapshot(snap, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"], intact_damage=rc["intact_damage"],
                                      remove_vapour=rc["remove_vapour"],
                                      vapour_energy=None if rc["vapour_energy"] == _config.AUTO else rc["vapour_energy"])
     t0 = float(hinfo["time_s"])
     os.makedirs(run_dir, exist_ok=True)
-    p = runner.plan(cfg, text)
+    p = impact_model.plan(cfg, text)
     R = pipeline._target_radius(p)
     wall = time.perf_counter()
     res, ninfo = pipeline.reaccumulate(cfg, text, s, t0, run_dir, cfg["run"]["name"], target_radius=R,
@@ -157,9 +161,9 @@ def nbody(cfg, text, snap, variant, nbody_end, run_dir, info, spacing):
 def summarize(path, spacing, vapour_mass=0.0):
     """M_LR/M_tot, M_LF/M_tot, bodies and N(>k d_h) of an N-body sphere snapshot
     (NAME.nbody.NNNN.h5: every body, aside ones too), for comparing runs at a common time."""
-    from jaxsph import io
+    from jaxsph.nbody.spheres import read_spheres
 
-    s, attrs = io.read_spheres(path)
+    s, attrs = read_spheres(path)
     alive = np.asarray(s.alive)
     m = np.sort(np.asarray(s.m, np.float64)[alive])[::-1]
     D = 2 * np.asarray(s.r, np.float64)[alive]

@@ -25,94 +25,40 @@ import argparse
 import json
 import sys
 
-from . import __version__
-
-# Tolerances of the command-line verification runs; tests/test_verification.py
-# states the reasoning next to the same figures.
-SOD_L1_MAX = 0.05  # at the default dx = 1/80
-SEDOV_FRONT_MAX = 0.05  # relative shock-radius error (issue 2)
-ROD_SPEED_MAX = 0.03  # relative error of the P-wave speed (issue 3)
-ROTATION_LZ_PER_TURN = 1e-5  # relative angular-momentum drift per turn (measured 3.4e-7)
-RINGS_ENERGY_MAX = 1e-3  # relative total-energy error over the run
-RINGS_STRAY_FRACTION = 0.01  # particles torn off a ring at the contact, as a fraction of the ring
-
+from jaxsph import __version__
 
 def _verify(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
-    from .verify import run_sedov, run_sod
+    from jaxsph import verify
+    from jaxsph.verify import verdicts
 
     print(f"jaxsph {__version__}: verification problem '{args.problem}', "
           f"{'float32' if args.float32 else 'float64'}, integrator {args.integrator}", file=sys.stderr)
-    if args.problem in ("rod", "rotation", "rings", "bar"):
-        return _verify_solid(args)
+    show = not args.quiet
     if args.problem == "sod":
-        dx = args.dx or 1 / 80
-        r = run_sod(dx, args.out, args.integrator, progress=not args.quiet)
-        ok = r["L1_density"] <= SOD_L1_MAX or dx > 1 / 80
-        print(f"Sod: {r['n']} particles, {r['steps']} steps, {r['wall_s']:.1f} s wall")
-        print(f"  L1(density) over -0.4 < x < 0.4 at t = 0.2: {r['L1_density']:.5f} "
-              f"(tolerance {SOD_L1_MAX} at dx <= 1/80) -> {'PASS' if ok else 'FAIL'}")
-    else:
-        n = args.n or 32
-        r = run_sedov(n, args.out, args.integrator, progress=not args.quiet)
-        ok = abs(r["rel_error_front"]) <= SEDOV_FRONT_MAX
-        print(f"Sedov: {r['n']} particles, {r['steps']} steps, {r['wall_s']:.1f} s wall")
-        print(f"  shock radius at t = {r['t']}: measured {r['R_front']:.4f}, similarity solution "
-              f"{r['R_exact']:.4f} (xi0 = {r['xi0']:.5f}), relative error {r['rel_error_front']:+.3%} "
-              f"(tolerance {SEDOV_FRONT_MAX:.0%}) -> {'PASS' if ok else 'FAIL'}")
-        print(f"  density peak at r = {r['R_peak']:.4f} ({r['rel_error_peak']:+.2%}), "
-              f"peak density {r['peak_density']:.2f} (exact jump 4)")
-    if args.out:
-        print(f"  snapshots: {', '.join(r['snapshots'])}")
-        print(f"  figure and figures as JSON in {args.out}")
-    return 0 if ok else 1
-
-
-def _verify_solid(args) -> int:
-    from .verify import run_bar, run_rings, run_rod, run_rotation
-
-    quiet = not args.quiet
-    if args.problem == "rod":
-        r = run_rod(args.n or 40, args.out, args.integrator, progress=quiet)
-        ok = abs(r["rel_error"]) <= ROD_SPEED_MAX
-        print(f"Rod: {r['n']} particles, {r['steps']} steps, {r['wall_s']:.1f} s wall")
-        print(f"  P-wave speed {r['c_measured']:.5f}, exact sqrt((K + 4mu/3)/rho0) = {r['c_exact']:.5f}: "
-              f"{r['rel_error']:+.2%} (tolerance {ROD_SPEED_MAX:.0%}) -> {'PASS' if ok else 'FAIL'}")
+        dx = args.dx or verdicts.SOD_DX
+        r = verify.run_sod(dx, args.out, args.integrator, progress=show)
+        ok, lines = verdicts.sod(r, dx)
+    elif args.problem == "sedov":
+        r = verify.run_sedov(args.n or 32, args.out, args.integrator, progress=show)
+        ok, lines = verdicts.sedov(r)
+    elif args.problem == "rod":
+        r = verify.run_rod(args.n or 40, args.out, args.integrator, progress=show)
+        ok, lines = verdicts.rod(r)
     elif args.problem == "rotation":
         turns = args.turns or 2.0
-        r = run_rotation(turns, args.out, args.integrator, progress=quiet)
-        bound = ROTATION_LZ_PER_TURN * turns
-        ok = r["max_rel_Lz_drift"] <= bound and r["max_abs_S"] <= r["centrifugal_stress"]
-        print(f"Rotation: {r['n']} particles, {turns:g} turns, {r['steps']} steps, {r['wall_s']:.1f} s wall")
-        print(f"  |L_z/L_z(0) - 1| <= {r['max_rel_Lz_drift']:.2e} (bound {bound:.1e}); max |S| = "
-              f"{r['max_abs_S']:.3e} (bound rho omega^2 R^2 = {r['centrifugal_stress']:.3e}) -> "
-              f"{'PASS' if ok else 'FAIL'}")
+        r = verify.run_rotation(turns, args.out, args.integrator, progress=show)
+        ok, lines = verdicts.rotation(r, turns)
     elif args.problem == "bar":
-        r = run_bar(args.out, args.integrator, progress=quiet)
-        ok = (r["damage_before_threshold"] == 0 and r["damaged_without_active_flaw"] == 0
-              and r["damage_decreases"] == 0 and r["fully_damaged"] > 0 and r["max_tension_fully_damaged"] <= 1e-12)
-        print(f"Bar: {r['n']} particles, {r['steps']} steps, {r['wall_s']:.1f} s wall; weakest flaw at strain "
-              f"{r['weakest_threshold']:.2e}")
-        print(f"  {r['fully_damaged']} particles fully damaged, mean D {r['mean_damage']:.3f}; damage before the "
-              f"weakest threshold: {r['damage_before_threshold']}; damaged without an active flaw: "
-              f"{r['damaged_without_active_flaw']}; decreases of D: {r['damage_decreases']}; largest tension in "
-              f"fully damaged material: {r['max_tension_fully_damaged']} -> {'PASS' if ok else 'FAIL'}")
+        r = verify.run_bar(args.out, args.integrator, progress=show)
+        ok, lines = verdicts.bar(r)
     else:
-        r = run_rings(args.dx or 0.1, args.t_end or 180.0, args.out, args.integrator, progress=quiet,
-                      dim=3 if args.slab else 2)
-        intact = all(s <= RINGS_STRAY_FRACTION * n for s, n in zip(r["stray_particles_per_ring"], r["ring_particles"]))
-        ok = r["separated"] and intact and r["max_rel_energy_error"] <= RINGS_ENERGY_MAX
-        print(f"Rings: {r['n']} particles ({'2-D' if r['dim'] == 2 else 'z-periodic slab'}), {r['steps']} steps, "
-              f"{r['wall_s']:.1f} s wall")
-        print(f"  first contact at t = {r['first_contact']}; at the end the rings are {r['gap_between_rings_final']:.3f} "
-              f"apart (kernel support {r['support']:.3f}) and recede at {r['receding_speed_final']:+.4f} "
-              f"(approach {2 * r['initial_vx_left_ring']:.4f})")
-        print(f"  particles outside each ring's main body: {r['stray_particles_per_ring']} of "
-              f"{r['ring_particles']} (tolerance {RINGS_STRAY_FRACTION:.0%}); density range {r['rho_range'][0]:.3f} .. "
-              f"{r['rho_range'][1]:.3f}; |E/E0 - 1| <= {r['max_rel_energy_error']:.2e} "
-              f"(tolerance {RINGS_ENERGY_MAX:.0e}) -> {'PASS' if ok else 'FAIL'}")
+        r = verify.run_rings(args.dx or 0.1, args.t_end or 180.0, args.out, args.integrator, progress=show,
+                             dim=3 if args.slab else 2)
+        ok, lines = verdicts.rings(r)
+    print("\n".join(lines))
     if args.out:
         print(f"  snapshots: {', '.join(r['snapshots'])}")
         print(f"  figure and figures as JSON in {args.out}")
@@ -120,7 +66,7 @@ def _verify_solid(args) -> int:
 
 
 def _materials(args) -> int:
-    from .materials import library
+    from jaxsph.materials.library import library
 
     lib = library()
     if args.json:
@@ -141,7 +87,7 @@ def _materials(args) -> int:
 
 
 def _run(args) -> int:
-    from . import config, runner
+    from jaxsph.impact import config, runner
 
     if args.resume:
         if args.preset or args.particles or args.out:
@@ -157,9 +103,10 @@ def _run(args) -> int:
     out = {"out": result["out"], "t": result["t"], "steps": result["steps"], "stop": result["stop"],
            "snapshots": len(result["snapshots"])}
     if args.analyze:
-        from . import analysis
+        from jaxsph.impact.model import run_inputs
+        from jaxsph.post import analysis
 
-        summary = analysis.analyze_run(result["out"])
+        summary = analysis.analyze_run(result["out"], **run_inputs(result["out"]))
         out.update({k: summary[k] for k in ("n_fragments", "largest_remnant_fof_fraction", "bound_mass_fraction",
                                             "mass_fraction_above_v_esc", "Q_over_QstarD", "M_LR_ls2012")
                     if k in summary})
@@ -169,7 +116,7 @@ def _run(args) -> int:
 
 
 def _config_text(args) -> tuple[dict, str]:
-    from . import config
+    from jaxsph.impact import config
 
     if bool(args.preset) == bool(args.config):
         raise config.ConfigError("give either CONFIG.toml or --preset NAME")
@@ -187,7 +134,7 @@ def _config_text(args) -> tuple[dict, str]:
 
 
 def _impact(args) -> int:
-    from . import config, pipeline
+    from jaxsph.impact import config, pipeline
 
     if not args.out:
         raise config.ConfigError("give --out DIR")
@@ -207,7 +154,7 @@ def _impact(args) -> int:
 
 
 def _reaccumulate(args) -> int:
-    from . import config, pipeline
+    from jaxsph.impact import config, pipeline
 
     cfg, text = (config.load(args.config) if args.config else (None, None))
     out = pipeline.reaccumulate_file(args.snapshot, args.out, cfg, text, progress=not args.quiet)
@@ -216,23 +163,25 @@ def _reaccumulate(args) -> int:
 
 
 def _preset(args) -> int:
-    from . import config
+    from jaxsph.impact import config
 
     sys.stdout.write(config.preset_text(args.name, args.particles))
     return 0
 
 
 def _analyze(args) -> int:
-    from . import analysis
+    from jaxsph.impact.model import run_inputs
+    from jaxsph.post import analysis
 
-    summary = analysis.analyze_run(args.dir, time=args.time, link=args.link, damage_threshold=args.damage_threshold,
+    summary = analysis.analyze_run(args.dir, **run_inputs(args.dir), time=args.time, link=args.link, damage_threshold=args.damage_threshold,
                                    plots=not args.no_plots)
     print(json.dumps(summary, indent=2, default=float))
     return 0
 
 
 def _calibrate(args) -> int:
-    from . import calibrate, config
+    from jaxsph.fit import calibrate
+    from jaxsph.impact import config
 
     if args.resume:
         cfg = calibrate.load(args.config)[0] if args.config else None
@@ -247,12 +196,13 @@ def _calibrate(args) -> int:
                       "best_loss": res["best_loss"], "parameters": res["params"], "truth": res["truth"],
                       "files": "trajectory.csv, result.json, " + ("law_reference.csv" if "law" in res else
                                                                    "reference.csv")
-                               + ", checkpoint.npz, loss.png, parameters.png, fit.png"}, indent=2, default=float))
+                               + ", checkpoint.eqx, loss.png, parameters.png, fit.png"}, indent=2, default=float))
     return 0
 
 
 def _ensemble(args) -> int:
-    from . import config, ensemble
+    from jaxsph.impact import config
+    from jaxsph.fit import ensemble
 
     if not args.out:
         raise config.ConfigError("give --out DIR")
@@ -271,7 +221,7 @@ def _qstar(args) -> int:
 
     import jax
 
-    from . import qstar
+    from jaxsph.fit import qstar
 
     jax.config.update("jax_enable_x64", True)
     if not args.quiet:
@@ -279,7 +229,7 @@ def _qstar(args) -> int:
     radii, speeds = _floats(args.radii, "--radii"), _floats(args.speeds, "--speeds")
     bracket = _floats(args.bracket, "--bracket")
     if len(bracket) != 2:
-        from . import config
+        from jaxsph.impact import config
 
         raise config.ConfigError(f"--bracket = {args.bracket!r}: give two numbers q_lo,q_hi")
     res = qstar.sweep(args.material, radii, speeds, args.out, angle=args.angle, particles=args.particles,
@@ -291,7 +241,7 @@ def _qstar(args) -> int:
 
 
 def _floats(text: str, flag: str) -> list[float]:
-    from . import config
+    from jaxsph.impact import config
 
     try:
         vals = [float(a) for a in text.split(",") if a.strip()]
@@ -368,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Fit material/impact parameters with optax against a twin experiment, a "
                                     "reference.csv, or a published remnant law over an ensemble of impacts "
                                     "(calibration/twin-weibull.toml, calibration/ls2012-strength.toml); reverse-"
-                                    "mode or smoothed gradients. Schema: jaxsph.calibrate.")
+                                    "mode or smoothed gradients. Schema: jaxsph.fit.calibrate.")
     ca.add_argument("config", nargs="?", help="a calibration config (see calibration/*.toml)")
     ca.add_argument("--out", help="output directory (trajectory, checkpoint, result, figures)")
     ca.add_argument("--resume", metavar="DIR", help="continue an interrupted calibration from its checkpoint")
@@ -390,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     en.set_defaults(func=_ensemble)
 
     qs = sub.add_parser("qstar", help="Q*_D (M_LR/M_tot = 0.5) by bisection over the projectile size, against "
-                                      "Benz & Asphaug 1999", description="Q*_D by bisection (jaxsph.qstar): strength "
+                                      "Benz & Asphaug 1999", description="Q*_D by bisection (jaxsph.fit.qstar): strength "
                                       "regime by the largest intact fragment, gravity regime by the bound mass.")
     qs.add_argument("--material", default="basalt", help="library material with a BA99 law (basalt, ice)")
     qs.add_argument("--radii", default="0.01,0.1,1,10,100,1000,10000", help="target radii [m], comma-separated")
@@ -412,9 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .calibrate import CalibrationError
-    from .runner import RunError
-    from .simulate import SimulationError
+    from jaxsph.fit.calibrate import CalibrationError
+    from jaxsph.impact.runner import RunError
+    from jaxsph.sph.simulate import SimulationError
 
     args = build_parser().parse_args(argv)
     try:

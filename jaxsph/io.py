@@ -1,4 +1,4 @@
-"""HDF5 snapshots with miluphcuda's dataset names (physics-notes 11.1).
+"""HDF5 snapshots with miluphcuda's dataset names (its src/io.cu; README.md, "Snapshots (HDF5)").
 
 Schema (one file per output, SI units, arrays (N, ...) in particle order of
 the state, gzip-compressed):
@@ -32,7 +32,7 @@ impact runs add ``dt`` (mean step of the last segment, s) and
 Files are written to a temporary name in the same directory and renamed,
 so a killed run never leaves a truncated snapshot under the final name.
 
-Sphere snapshots (the N-body phase: ``NAME.handoff.h5``, ``NAME.nbody.NNNN.h5``),
+Sphere snapshots (the N-body phase, written and read by :mod:`jaxsph.nbody.spheres`: ``NAME.handoff.h5``, ``NAME.nbody.NNNN.h5``),
 root attribute ``kind = "spheres"``, SI units, one row per body:
 
     /x, /v              (N, 3)  m, m/s
@@ -50,16 +50,19 @@ a handoff file adds ``source`` (the SPH snapshot) and ``handoff`` (JSON).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import glob
 import os
+import re
 import tempfile
 
 import h5py
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__
-from .state import ParticleState, make_state
+from jaxsph import __version__
+from jaxsph.state import ParticleState, make_state
 
 REQUIRED = ("x", "v", "m", "rho", "e", "sml", "material_type")
 
@@ -82,12 +85,49 @@ def atomic_write(path: str, write) -> str:
     return path
 
 
-def _atomic_h5(path: str, fill) -> str:
+def atomic_h5(path: str, fill) -> str:
+    """Write an HDF5 file through ``fill(h5py.File)``, atomically (:func:`atomic_write`)."""
+
     def write(tmp):
         with h5py.File(tmp, "w") as f:
             fill(f)
 
     return atomic_write(path, write)
+
+
+def write_csv(path: str, rows, columns) -> str:
+    """Write a CSV table atomically (:func:`atomic_write`): a header of ``columns``, then one line per row;
+    a row is a dict (its values for ``columns``, in that order) or a sequence of cells (strings are written
+    as they are, so callers choose the number format)."""
+    columns = list(columns)
+
+    def write(tmp):
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(columns)
+            for r in rows:
+                w.writerow([r[k] for k in columns] if isinstance(r, dict) else r)
+
+    return atomic_write(path, write)
+
+
+def read_csv(path: str, *, ints=()) -> list[dict]:
+    """Rows of a CSV table written by :func:`write_csv` as dicts of floats (the columns in ``ints`` as int);
+    a missing file reads as no rows."""
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: (int(float(v)) if k in ints else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+SNAPSHOT_NAME = re.compile(r"\.(\d{4,})\.h5$")  # NAME.NNNN.h5
+
+
+def snapshots(out_dir: str, name: str | None = None) -> list[str]:
+    """The SPH snapshots NAME.NNNN.h5 in ``out_dir`` (any NAME if None), in output order."""
+    pat = os.path.join(out_dir, f"{name or '*'}.*.h5")
+    return sorted((p for p in glob.glob(pat) if SNAPSHOT_NAME.search(p)),
+                  key=lambda p: int(SNAPSHOT_NAME.search(p).group(1)))
 
 
 def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",
@@ -131,7 +171,7 @@ def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, 
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
 
-    return _atomic_h5(path, fill)
+    return atomic_h5(path, fill)
 
 
 def read_snapshot(path: str) -> tuple[ParticleState, dict]:
@@ -159,6 +199,13 @@ def read_snapshot(path: str) -> tuple[ParticleState, dict]:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
         attrs["datasets"] = sorted(f.keys())
     return state, attrs
+
+
+def damage_of(source):
+    """The damage D (not its cube root d = D^(1/3), which states and snapshots hold) as a float64 host array:
+    of snapshot arrays (:func:`read_arrays`) or of a state's ``damage``; None without fracture."""
+    d = source.get("DIM_root_of_damage_tensile") if isinstance(source, dict) else source
+    return None if d is None else np.asarray(d, np.float64) ** 3
 
 
 def read_snapshot_time(path: str) -> float:
@@ -206,40 +253,3 @@ class SnapshotWriter:
         extra["number_of_interactions"] = np.asarray(nlist.count, np.int32)
         path = os.path.join(self.out_dir, f"{self.name}.{len(self.paths):04d}.h5")
         self.paths.append(write_snapshot(path, state, float(t), int(step), config=self.config, extra=extra))
-
-
-SPHERES_REQUIRED = ("x", "v", "m", "radius")
-
-
-def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", attrs: dict | None = None) -> str:
-    """Write a :class:`jaxsph.spheres.Spheres` atomically (schema in the module docstring)."""
-
-    def fill(f):
-        for name, a in (("x", s.x), ("v", s.v), ("m", s.m), ("radius", s.r), ("spin", s.w),
-                        ("alive", s.alive), ("aside", s.aside), ("origin", s.origin)):
-            f.create_dataset(name, data=np.asarray(a), compression="gzip", compression_opts=4)
-        f.attrs.update({"time": float(t), "step": int(step), "code": "jaxsph", "version": __version__,
-                        "config": config, "units": "SI", "kind": "spheres"})
-        for k, v in (attrs or {}).items():
-            f.attrs[k] = v
-
-    return _atomic_h5(path, fill)
-
-
-def read_spheres(path: str, dtype=None):
-    """Read a sphere snapshot: (Spheres, attrs).  Missing fields or bad values raise ValueError."""
-    from .spheres import make_spheres
-
-    with h5py.File(path, "r") as f:
-        missing = [k for k in SPHERES_REQUIRED if k not in f]
-        if missing:
-            raise ValueError(f"sphere snapshot {path}: missing datasets {missing} (need {list(SPHERES_REQUIRED)}; "
-                             f"has {sorted(f.keys())})")
-        get = lambda k, default=None: np.asarray(f[k][...]) if k in f else default
-        try:
-            s = make_spheres(get("x"), get("v"), get("m"), get("radius"), get("spin"), alive=get("alive"),
-                             aside=get("aside"), origin=get("origin"), dtype=dtype)
-        except ValueError as e:
-            raise ValueError(f"sphere snapshot {path}: {e}") from None
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    return s, attrs

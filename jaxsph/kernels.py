@@ -11,7 +11,7 @@ This is the M4 B-spline of Monaghan with the *textbook* smoothing length ``h``
 (``h_M``): its support radius is ``2 h``.  miluphcuda calls the support radius
 itself ``sml`` (= 2 h here), so every constant that multiplies ``h`` in that
 code (artificial viscosity, Courant factor, crack-growth radius, softening)
-is twice ours; see ``../shared/reference/physics-notes.md`` section 0.
+is twice ours; see README.md, "Conventions" (smoothing length).
 Throughout jaxsph ``h`` is the textbook smoothing length, in metres, and the
 kernel reaches zero at ``r = support * h`` with ``support = 2``.
 """

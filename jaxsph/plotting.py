@@ -14,3 +14,17 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig, path: str, *, dpi: int = 120) -> str:
+    """Lay ``fig`` out, write it to ``path`` atomically (the format from the extension: .png, .pdf, .svg)
+    and close it; returns the path."""
+    import os
+
+    from jaxsph.io import atomic_write
+
+    fig.tight_layout()
+    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
+    pyplot().close(fig)
+    return path

@@ -72,6 +72,12 @@ class ParticleState(eqx.Module):
     def n(self) -> int:
         return self.x.shape[0]
 
+    @property
+    def D(self) -> Optional[Float[Array, " n"]]:
+        """The scalar tensile damage D in [0, 1] (``damage`` holds its cube root d = D^(1/3), the evolved
+        variable of Benz & Asphaug 1994); None without fracture."""
+        return None if self.damage is None else self.damage**3
+
     def evolved(self) -> Fields:
         return Fields(self.x, self.v, self.rho, self.u, self.h, self.S, self.damage)
 

@@ -26,10 +26,10 @@ if mode == "process":
 
 import numpy as np  # noqa: E402
 
-from jaxsph import config  # noqa: E402
-from jaxsph.ensemble import run_batch  # noqa: E402
-from jaxsph.experiment import make_experiment  # noqa: E402
-from jaxsph.objectives import default_observation  # noqa: E402
+from jaxsph.impact import config# noqa: E402
+from jaxsph.fit.ensemble import run_batch  # noqa: E402
+from jaxsph.fit.experiment import make_experiment  # noqa: E402
+from jaxsph.fit.objectives import default_observation  # noqa: E402
 
 ANGLES = np.array([0.0, 20.0, 40.0, 60.0])
 SPEEDS = np.full(4, 5000.0)

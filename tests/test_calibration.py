@@ -8,9 +8,9 @@ import os
 import numpy as np
 import pytest
 
-from jaxsph import calibrate
+from jaxsph.fit import calibrate
 from jaxsph.cli import main
-from jaxsph.config import ConfigError
+from jaxsph.impact.config import ConfigError
 
 BASE = """
 [calibration]
@@ -95,7 +95,7 @@ def test_reference_file_checks(tmp_path):
 @pytest.mark.campaign  # ~6 min (eight calibration iterations); passed 2026-12-16
 def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
     """An interrupted fit, resumed, ends where the uninterrupted one does."""
-    from jaxsph import config
+    from jaxsph.impact import config
 
     (tmp_path / "run.toml").write_text(config.preset_text("seed-1km", 120))
     t = text(iterations=4).replace('run = "seed-1km"', 'run = "run.toml"')
@@ -162,3 +162,20 @@ def test_twin_experiment_recovers_weibull_m_and_shear_modulus(tmp_path):
 
 
 TWIN_TOLERANCE = 0.05
+
+
+def test_one_iteration_at_60_particles_writes_every_output(tmp_path):
+    """The whole driver in the default run: twin reference, reverse-mode gradient, the optimiser's step, the
+    checkpoint, trajectory, result and figures, on 60 particles over 0.05 s (about a minute, mostly XLA)."""
+    t = text(iterations=1).replace("particles = 120", "particles = 60").replace("end_time = 0.2", "end_time = 0.05")
+    out = tmp_path / "cal"
+    res = calibrate.calibrate(calibrate.loads(t), t, str(out), progress=False)
+    assert res["iterations"] == 1 and res["experiment"]["particles"] >= 40
+    row = res["final"]
+    assert np.isfinite(row["loss"]) and row["loss"] >= 0 and np.isfinite(row["grad_weibull_m"])
+    for name in ("config.toml", "reference.csv", "trajectory.csv", "checkpoint.eqx", "result.json",
+                 "calibrate.log", "loss.png", "parameters.png", "fit.png"):
+        assert (out / name).exists(), name
+    with open(out / "trajectory.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == 1
+    assert "iter    0" in (out / "calibrate.log").read_text()

@@ -21,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import config, ensemble
-from jaxsph.experiment import Experiment, make_experiment
-from jaxsph.objectives import default_observation
+from jaxsph.impact import config
+from jaxsph.fit import ensemble
+from jaxsph.fit.experiment import Experiment, make_experiment
+from jaxsph.fit.objectives import default_observation
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 WORKER = os.path.join(HERE, "ensemble_worker.py")

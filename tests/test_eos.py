@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph.eos import IdealGas, MieGruneisen, Murnaghan, Tabulated, Tillotson, read_table, write_table
-from jaxsph.materials import available, eos_from_dict, material
+from jaxsph.materials.eos import IdealGas, MieGruneisen, Murnaghan, Tabulated, Tillotson, read_table, write_table
+from jaxsph.materials.library import available, eos_from_dict, material
 
 DATA = pathlib.Path(__file__).parent / "data"
 TILLOTSON_MATERIALS = ["basalt", "ice", "granite"]

@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import neighbors
-from jaxsph.equations import ArtificialConductivity, BalsaraSwitch, Hydro, MonaghanViscosity
+from jaxsph.sph import neighbors
+from jaxsph.sph.equations import ArtificialConductivity, BalsaraSwitch, Hydro, MonaghanViscosity
 from jaxsph.kernels import CubicSpline
-from jaxsph.materials import MaterialSet, gas
-from jaxsph.pairs import _forward, pair_sum
+from jaxsph.materials.library import MaterialSet, gas
+from jaxsph.sph.pairs import _forward, pair_sum
 from jaxsph.space import Space, periodic_box
 from jaxsph.state import make_state
 
@@ -70,10 +70,10 @@ def test_custom_vjp_matches_plain_autodiff():
     static = model.pair_terms()
     import equinox as eqx
 
-    from jaxsph.equations import _Combined
+    from jaxsph.sph.equations import CombinedTerms
 
     theta, static = eqx.partition(static, eqx.is_array)
-    fn = _Combined(static)
+    fn = CombinedTerms(static)
     rho, p, c = model.thermo(st, nl)
     fields = model._pair_fields(st, rho, p, c)
     w = {k: jnp.asarray(np.random.default_rng(1).normal(size=st.n)) for k in ("drho", "dv0", "dv1", "dv2", "du")}
@@ -91,7 +91,7 @@ def test_custom_vjp_matches_plain_autodiff():
 
 def _du_of_term(term, st, nl, p, space=Space()):
     """du/dt of one pair term alone on state ``st`` with pressures ``p``."""
-    from jaxsph.equations import PairTerms
+    from jaxsph.sph.equations import PairTerms
 
     fields = {"x0": st.x[:, 0], "x1": st.x[:, 1], "x2": st.x[:, 2], "v0": st.v[:, 0], "v1": st.v[:, 1],
               "v2": st.v[:, 2], "m": st.m, "rho": st.rho, "h": st.h, "u": st.u, "P": p}

@@ -6,12 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import fracture, neighbors, tensor
-from jaxsph.equations import TimeStepCriteria
-from jaxsph.integrate import make_stepper, PredictorCorrector
-from jaxsph.materials import MaterialSet, elastic_solid, library
-from jaxsph.simulate import integrate_steps, simulate
-from jaxsph.solid import Solid
+from jaxsph.solids import fracture, tensor
+from jaxsph.sph import neighbors
+from jaxsph.sph.equations import TimeStepCriteria
+from jaxsph.sph.integrate import make_stepper, PredictorCorrector
+from jaxsph.materials.library import MaterialSet, elastic_solid, library
+from jaxsph.sph.simulate import integrate_steps, simulate
+from jaxsph.solids.solid import Solid
 from jaxsph.verify import bar
 
 
@@ -102,7 +103,7 @@ def test_pulled_bar_damages_after_its_weakest_flaws_and_damage_never_heals():
 
     def out(t, step, s, nl):
         f = model.snapshot_fields(s, nl)
-        D = np.asarray(s.damage) ** 3
+        D = np.asarray(s.D)
         sig = model.stress(s, f["p"])
         rec.append((t, D, np.asarray(f["local_strain"]), np.asarray(s.n_active), np.asarray(tensor.largest_eigenvalue(sig))))
 
@@ -164,7 +165,7 @@ def test_discrete_damage_is_the_zero_width_limit_of_the_smooth_one():
     for w in (None, 1e-2, 1e-6, 1e-8):
         model, st, _ = bar_setup(width=w, nx=12, ny=4)
         fin, _ = simulate(model, make_stepper("predictor_corrector"), st, 4.0, progress=False)
-        finals[w] = np.asarray(fin.damage) ** 3
+        finals[w] = np.asarray(fin.D)
     ref = finals[None]
     assert ref.max() > 0.05
     assert np.mean(finals[1e-2]) == pytest.approx(np.mean(ref), rel=0.01)
@@ -173,7 +174,7 @@ def test_discrete_damage_is_the_zero_width_limit_of_the_smooth_one():
 
 
 def test_published_weibull_sets_are_selectable_by_name():
-    from jaxsph.materials import material
+    from jaxsph.materials.library import material
 
     assert material("basalt", fracture={"set": "ba94_nakamura"}).fracture == {"weibull_k": 5e34, "weibull_m": 8.5}
     assert material("basalt").fracture == {"weibull_k": 4e35, "weibull_m": 9.0}

@@ -4,7 +4,8 @@ potential, and a friends-of-friends linking length tied to the initial particle 
 import numpy as np
 import pytest
 
-from jaxsph import fragments, gravity
+from jaxsph.post import fragments
+from jaxsph import gravity as gravity
 
 G = gravity.G_SI
 
@@ -94,3 +95,16 @@ def test_an_expanding_cloud_is_not_linked_through_its_grown_smoothing_lengths():
 def test_initial_smoothing_length_refuses_a_bad_eta():
     with pytest.raises(ValueError, match="physics.eta"):
         fragments.initial_smoothing_length([1.0], 2700.0, eta=0.0)
+
+
+def test_friend_pairs_with_unequal_radii_match_brute_force():
+    """The k-d tree search is queried at twice the largest radius and filtered per pair: a small particle
+    next to a large one (a fine projectile beside the target) must link exactly when d < r_i + r_j."""
+    rng = np.random.default_rng(3)
+    x = rng.random((300, 3))
+    r = rng.uniform(0.01, 0.08, 300)
+    i, j = fragments.friend_pairs(x, r)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    bi, bj = np.nonzero(np.triu(d < r[:, None] + r[None, :], k=1))
+    assert sorted(zip(i.tolist(), j.tolist())) == sorted(zip(bi.tolist(), bj.tolist()))
+    assert len(bi) > 100

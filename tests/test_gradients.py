@@ -15,12 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import lattice, neighbors
-from jaxsph.eos import IdealGas
-from jaxsph.equations import Hydro, TimeStepCriteria
-from jaxsph.integrate import PredictorCorrector
-from jaxsph.materials import Material, MaterialSet
-from jaxsph.simulate import integrate_steps
+from jaxsph import lattice
+from jaxsph.sph import neighbors
+from jaxsph.materials.eos import IdealGas
+from jaxsph.sph.equations import Hydro, TimeStepCriteria
+from jaxsph.sph.integrate import PredictorCorrector
+from jaxsph.materials.library import Material, MaterialSet
+from jaxsph.sph.simulate import integrate_steps
 from jaxsph.space import periodic_box
 from jaxsph.state import make_state
 

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from jaxsph import handoff, pipeline
-from jaxsph.materials import MaterialSet, material
+from jaxsph.nbody import handoff
+from jaxsph.impact import pipeline
+from jaxsph.materials.library import MaterialSet, material
 
 
 def _arrays(e):
@@ -16,7 +17,7 @@ def _arrays(e):
 
 def test_vaporisation_energy_is_the_tillotson_e_cv():
     mats = MaterialSet((material("basalt"), material("ice")))
-    np.testing.assert_array_equal(handoff.vaporisation_energy(mats), [1.82e7, 3.04e6])
+    np.testing.assert_array_equal(mats.vaporisation_energies(), [1.82e7, 3.04e6])
 
 
 def test_vapour_is_left_out_and_counted():

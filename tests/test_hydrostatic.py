@@ -13,14 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import config, hydrostatic
-from jaxsph.eos import IdealGas
+from jaxsph.impact import config, hydrostatic
+from jaxsph.materials.eos import IdealGas
 from jaxsph.gravity import G_SI, DirectGravity
-from jaxsph.integrate import make_stepper
-from jaxsph.materials import MaterialSet, material
-from jaxsph.scenario import Body, build
-from jaxsph.simulate import simulate
-from jaxsph.solid import Solid
+from jaxsph.sph.integrate import make_stepper
+from jaxsph.materials.library import MaterialSet, material
+from jaxsph.impact.scenario import Body, build
+from jaxsph.sph.simulate import simulate
+from jaxsph.solids.solid import Solid
 
 R = 1.0e5  # m: twice the radius of Durda et al.'s D = 100 km targets, so 4x their overburden (P ~ R^2)
 BASALT = MaterialSet((material("basalt"),))
@@ -138,7 +138,8 @@ def test_run_settles_the_target_before_the_impact(tmp_path):
     import json
     import tomllib
 
-    from jaxsph import io, runner
+    from jaxsph import io
+    from jaxsph.impact import runner
 
     text = _cfg("radius = 5e4\nhydrostatic = true").replace("particles = 100", "particles = 120") + """
 [[bodies]]

@@ -7,7 +7,10 @@ import shutil
 import numpy as np
 import pytest
 
-from jaxsph import analysis, cli, config, fragments, io, runner
+from jaxsph.post import analysis, fragments
+from jaxsph import cli, io
+from jaxsph.impact import config, runner
+from jaxsph.impact import model as impact_model
 
 SMALL = """
 [run]
@@ -59,7 +62,7 @@ def test_preset_text_is_complete_and_round_trips():
 def test_bad_config_names_the_key(text, match, tmp_path):
     with pytest.raises(config.ConfigError, match=match):
         cfg = config.loads(text)
-        runner.plan(cfg, text)
+        impact_model.plan(cfg, text)
 
 
 def test_cli_errors_before_compute(tmp_path, capsys):
@@ -106,7 +109,7 @@ def small_run(tmp_path_factory):
 
 def test_run_outputs(small_run):
     cfg_path, out = small_run
-    snaps = runner.snapshots(str(out))
+    snaps = io.snapshots(str(out))
     assert [os.path.basename(s) for s in snaps] == [f"small.{i:04d}.h5" for i in range(4)]
     arrays, attrs = io.read_arrays(snaps[-1])
     for name in ("x", "v", "m", "rho", "e", "sml", "p", "soundspeed", "material_type", "deviatoric_stress",
@@ -115,7 +118,7 @@ def test_run_outputs(small_run):
         assert name in arrays, name
     assert attrs["time"] == pytest.approx(0.015)
     assert attrs["config"] == SMALL and attrs["version"] and attrs["units"] == "SI"
-    rows = runner._read_csv(str(out / "diagnostics.csv"))
+    rows = io.read_csv(str(out / "diagnostics.csv"), ints=("step", "rebuilds"))
     assert [r["time"] for r in rows] == pytest.approx([0.0, 0.005, 0.01, 0.015])
     # conservation over the contact (momentum exact to round-off; energy to the step error)
     e0 = rows[0]["E_tot"]
@@ -140,8 +143,8 @@ def test_resume_equals_uninterrupted(small_run, tmp_path):
     b, _ = io.read_arrays(str(cut / "small.0003.h5"))
     for k in ("x", "v", "rho", "e", "sml", "deviatoric_stress", "DIM_root_of_damage_tensile"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    rows_a = runner._read_csv(str(out / "diagnostics.csv"))
-    rows_b = runner._read_csv(str(cut / "diagnostics.csv"))
+    rows_a = io.read_csv(str(out / "diagnostics.csv"), ints=("step", "rebuilds"))
+    rows_b = io.read_csv(str(cut / "diagnostics.csv"), ints=("step", "rebuilds"))
     assert [r["step"] for r in rows_a] == [r["step"] for r in rows_b]
 
 
@@ -174,7 +177,8 @@ def test_analyze_run(small_run, tmp_path):
     assert "bound" in s["figures"]["bound_mass_fraction"]
     lines = (d / "fragments.csv").read_text().splitlines()
     assert lines[0].startswith("rank,mass_kg,diameter_m") and len(lines) == s["n_fragments"] + 1
-    res = analysis.analyze_snapshot(runner.snapshots(str(d))[-1])
+    last = io.snapshots(str(d))[-1]
+    res = analysis.analyze_snapshot(last, **impact_model.snapshot_inputs(last))
     assert res["fragments"].mass.sum() == pytest.approx(res["total_mass"], rel=1e-12)
 
 

@@ -6,11 +6,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import lattice, neighbors
-from jaxsph.equations import Hydro, TimeStepCriteria
-from jaxsph.integrate import make_stepper
-from jaxsph.materials import MaterialSet, gas
-from jaxsph.simulate import simulate
+from jaxsph import lattice
+from jaxsph.sph import neighbors
+from jaxsph.sph.equations import Hydro, TimeStepCriteria
+from jaxsph.sph.integrate import make_stepper
+from jaxsph.materials.library import MaterialSet, gas
+from jaxsph.sph.simulate import simulate
 from jaxsph.space import periodic_box
 from jaxsph.state import Fields, make_state
 

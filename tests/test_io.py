@@ -59,9 +59,9 @@ def test_solid_fields_round_trip(tmp_path):
     import jax
     import jax.numpy as jnp
 
-    from jaxsph import fracture, solid
+    from jaxsph.solids import fracture, solid
     from jaxsph.io import read_snapshot, write_snapshot
-    from jaxsph.materials import MaterialSet, elastic_solid
+    from jaxsph.materials.library import MaterialSet, elastic_solid
     from jaxsph.state import make_state
 
     rng = np.random.default_rng(0)

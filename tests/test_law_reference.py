@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import calibrate, energetics, law_reference, smoothing
-from jaxsph.config import ConfigError
+from jaxsph.fit import calibrate, estimators, law_reference
+from jaxsph.post import energetics
+from jaxsph.impact.config import ConfigError
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUN = os.path.join(HERE, "..", "calibration", "strength-10m.toml")
@@ -18,7 +19,7 @@ RUN = os.path.join(HERE, "..", "calibration", "strength-10m.toml")
 
 def test_directions_are_orthogonal_with_gaussian_length():
     for d, n in ((1, 1), (3, 3), (3, 7)):
-        u = np.asarray(smoothing.directions(jax.random.key(1), d, n))
+        u = np.asarray(estimators.directions(jax.random.key(1), d, n))
         assert u.shape == (n, d)
         np.testing.assert_allclose(np.linalg.norm(u, axis=1), math.sqrt(d), rtol=1e-12)
         block = u[:min(n, d)]
@@ -32,7 +33,7 @@ def test_estimate_is_exact_for_a_quadratic():
     f = lambda th: (0.5 * th @ A @ th + b @ th, None)
     th = jnp.asarray([0.3, -1.2, 2.0])
     for seed in range(3):
-        (val, _), g, _ = smoothing.value_and_grad(f, 0.37, 3)(th, jax.random.key(seed))
+        (val, _), g, _ = estimators.value_and_grad(f, 0.37, 3)(th, jax.random.key(seed))
         np.testing.assert_allclose(g, A @ th + b, rtol=1e-12, atol=1e-13)
         assert float(val) == pytest.approx(float(f(th)[0]), rel=1e-14)
 
@@ -48,15 +49,15 @@ def test_smoothed_gradient_sees_the_trend_under_a_ripple():
     ad = jax.grad(lambda t: f(t)[0])(th)
     assert float(jnp.max(jnp.abs(ad - 2 * th))) > 1.0
     for seed in range(5):
-        _, g, _ = smoothing.value_and_grad(f, 0.2, 2)(th, jax.random.key(seed))
+        _, g, _ = estimators.value_and_grad(f, 0.2, 2)(th, jax.random.key(seed))
         np.testing.assert_allclose(g, 2 * th, atol=1.42e-2)
 
 
-def test_bad_smoothing_input():
+def test_bad_estimator_input():
     with pytest.raises(ValueError, match="sigma"):
-        smoothing.value_and_grad(lambda t: (t.sum(), None), 0.0, 1)
+        estimators.value_and_grad(lambda t: (t.sum(), None), 0.0, 1)
     with pytest.raises(ValueError, match="n >= 1"):
-        smoothing.directions(jax.random.key(0), 2, 0)
+        estimators.directions(jax.random.key(0), 2, 0)
 
 
 def _raw():
@@ -98,7 +99,7 @@ particles = 100
 end_time = 0.01
 optimizer = "adam"
 gradient = "smoothed"
-smoothing = 0.3
+sigma = 0.3
 iterations = 2
 learning_rate = 0.3
 
@@ -111,7 +112,7 @@ upper = 1e40
 kind = "law"
 law = "ls2012"
 q_ratios = [0.5, 1.5]
-observable = "largest_fragment"
+observable = "largest_intact"
 """
 
 
@@ -120,9 +121,9 @@ observable = "largest_fragment"
     (("q_ratios = [0.5, 1.5]", "q_ratios = []"), r"q_ratios = \[\]: give a non-empty list"),
     (("q_ratios = [0.5, 1.5]", "q_ratios = [0.5, -1.0]"), r"q_ratios = \[0.5, -1.0\]"),
     (("law = \"ls2012\"", "law = \"ls2013\""), r"calibration.reference.law = 'ls2013'"),
-    (("observable = \"largest_fragment\"", "observable = \"biggest\""), "calibration.reference.observable"),
+    (("observable = \"largest_intact\"", "observable = \"biggest\""), "calibration.reference.observable"),
     (("gradient = \"smoothed\"", "gradient = \"fd\""), "calibration.gradient"),
-    (("smoothing = 0.3", "smoothing = 0"), "calibration.smoothing = 0"),
+    (("sigma = 0.3", "sigma = 0"), "calibration.sigma = 0"),
     (("[calibration.reference]", "[calibration.objective]\nsfd = 1.0\n\n[calibration.reference]"),
      "calibration.objective: not used with reference.kind"),
     (("q_ratios = [0.5, 1.5]", "q_ratios = [0.5, 1.5, 0.5]"), "the values must be distinct"),
@@ -130,7 +131,7 @@ observable = "largest_fragment"
      "calibration.reference.truth: belongs to kind = \"twin\""),
     (("kind = \"law\"", "kind = \"twin\"\ntruth = { weibull_k = 1e35 }"),
      "calibration.reference.law: belongs to kind = \"law\""),
-    (("gradient = \"smoothed\"", "gradient = \"autodiff\""), "calibration.smoothing: only used with gradient"),
+    (("gradient = \"smoothed\"", "gradient = \"autodiff\""), "calibration.sigma: only used with gradient"),
 ])
 def test_law_config_errors_name_the_key(edit, match):
     with pytest.raises(ConfigError, match=match):
@@ -147,7 +148,7 @@ def test_law_fit_end_to_end(tmp_path):
     rows = calibrate._read_rows(os.path.join(out, "trajectory.csv"))
     assert len(rows) == 2 and all(math.isfinite(r["loss"]) for r in rows)
     for r in rows:
-        f = [r["largest_fragment_q0.5"], r["largest_fragment_q1.5"]]
+        f = [r["largest_intact_q0.5"], r["largest_intact_q1.5"]]
         assert all(0 <= v <= 1 for v in f)
         mis = ((f[0] - 0.75) ** 2 + (f[1] - 0.25) ** 2) / 2  # the loss is the mean squared misfit to LS2012
         assert r["loss"] == pytest.approx(mis, rel=1e-9)
@@ -165,6 +166,6 @@ def test_law_fit_end_to_end(tmp_path):
     assert [round(r["q"], 6) for r in result["law"]] == [0.5, 1.5]
     assert [r["law"] for r in result["law"]] == pytest.approx([0.75, 0.25])
     assert [e["particles"] for e in result["experiment"]] == [result["experiment"][0]["particles"]] * 2
-    for name in ("law_reference.csv", "fit.png", "loss.png", "parameters.png", "checkpoint.npz"):
+    for name in ("law_reference.csv", "fit.png", "loss.png", "parameters.png", "checkpoint.eqx"):
         assert os.path.exists(os.path.join(out, name)), name
     assert res["params"]["weibull_k"] == pytest.approx(min(rows, key=lambda r: r["loss"])["weibull_k"])

@@ -6,10 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import config, runner, solid
-from jaxsph.materials import MaterialSet, material
-from jaxsph.rheology import Rheology
-from jaxsph.solid import Solid
+from jaxsph.impact import config
+
+from jaxsph.impact import model as impact_model
+from jaxsph.solids import solid
+from jaxsph.materials.library import MaterialSet, material
+from jaxsph.solids.rheology import Rheology
+from jaxsph.solids.solid import Solid
 from jaxsph.state import make_state
 
 BODIES = """
@@ -29,9 +32,9 @@ def test_granite_yields_by_collins_from_a_config():
     # Before issue 14 the yield model was model-wide (von Mises) and no config key reached it: granite's
     # cohesion and friction were silently ignored (Y = Y_M = 1.5 GPa at every pressure).
     cfg = _cfg("", "granite")
-    mats = runner.materials_of(cfg)
+    mats = impact_model.materials_of(cfg)
     assert mats.materials[0].yield_model == "collins"
-    model = runner.model_of(cfg, mats, 1.0)
+    model = impact_model.model_of(cfg, mats, 1.0)
     prm = {"yield_stress": jnp.asarray([1.5e9]), "cohesion": jnp.asarray([9e7]),
            "friction_intact": jnp.asarray([2.0]), "friction_damaged": jnp.asarray([0.8]),
            "melt_energy": jnp.asarray([0.0]), "yield_model": mats.yield_codes(jnp.asarray([0]))}
@@ -84,7 +87,7 @@ yield_model = "collins"
 strength = { cohesion = 1e7, friction_intact = 1.2, friction_damaged = 0.6 }
 fracture = { set = "ba94_nakamura" }
 """, "weak_basalt")
-    (m,) = runner.materials_of(cfg).materials
+    (m,) = impact_model.materials_of(cfg).materials
     assert m.name == "weak_basalt" and m.yield_model == "collins" and m.rho0 == 2700.0
     assert m.strength["cohesion"] == 1e7 and m.strength["shear_modulus"] == 2.27e10
     assert m.fracture == {"weibull_k": 5.0e34, "weibull_m": 8.5}
@@ -99,7 +102,7 @@ eos = { kind = "murnaghan", rho0 = 2500.0, bulk_modulus = 4e10, n = 4.0 }
 strength = { shear_modulus = 3e10, bulk_modulus = 4e10, yield_stress = 5e9 }
 fracture = { weibull_k = 1e40, weibull_m = 10.0 }
 """, "glass")
-    (m,) = runner.materials_of(cfg).materials
+    (m,) = impact_model.materials_of(cfg).materials
     assert m.rho0 == 2500.0 and m.yield_model == "von_mises"
     p, c = m.eos.pressure_and_sound_speed(jnp.asarray(2500.0), jnp.asarray(0.0))
     assert float(p) == 0.0 and float(c) == pytest.approx((4e10 / 2500.0) ** 0.5)

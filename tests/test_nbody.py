@@ -11,10 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import cli, collisions as col, config, gravity, handoff, io
-from jaxsph import reaccumulation as ra
-from jaxsph import spheres as sp
-from jaxsph import tree
+from jaxsph import cli
+from jaxsph.nbody import collisions as col, handoff
+from jaxsph.impact import config
+from jaxsph import gravity as gravity
+from jaxsph.nbody import reaccumulation as ra
+from jaxsph.nbody import spheres as sp
+from jaxsph.gravity import tree
 
 G = gravity.G_SI
 
@@ -294,8 +297,8 @@ def test_handoff_conserves_mass_and_momentum_and_checks_its_input(tmp_path):
 
 def test_sphere_snapshot_round_trip_and_missing_fields(tmp_path):
     s = _pairs_state()
-    p = io.write_spheres(str(tmp_path / "s.h5"), s, 12.5, 3, config="x")
-    s2, attrs = io.read_spheres(p)
+    p = sp.write_spheres(str(tmp_path / "s.h5"), s, 12.5, 3, config="x")
+    s2, attrs = sp.read_spheres(p)
     assert attrs["time"] == 12.5 and attrs["kind"] == "spheres"
     for f in dataclasses.fields(s):
         np.testing.assert_array_equal(np.asarray(getattr(s2, f.name)), np.asarray(getattr(s, f.name)))
@@ -304,7 +307,7 @@ def test_sphere_snapshot_round_trip_and_missing_fields(tmp_path):
     with h5py.File(p, "a") as f:
         del f["radius"]
     with pytest.raises(ValueError, match=r"missing datasets \['radius'\]"):
-        io.read_spheres(p)
+        sp.read_spheres(p)
 
 
 def test_energy_error_past_the_bound_warns_and_says_where():
@@ -351,8 +354,8 @@ def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys)
     for f in ("tiny.handoff.h5", "tiny.nbody.0000.h5", "tiny.nbody.0001.h5", "nbody.csv", "bodies.csv",
               "outcome.json", "sfd_final.png", "velocities_final.png", "remnant_law.png"):
         assert os.path.exists(os.path.join(out, f)), f
-    h, attrs = io.read_spheres(os.path.join(out, "tiny.handoff.h5"))
-    fin, fattrs = io.read_spheres(os.path.join(out, "tiny.nbody.0001.h5"))
+    h, attrs = sp.read_spheres(os.path.join(out, "tiny.handoff.h5"))
+    fin, fattrs = sp.read_spheres(os.path.join(out, "tiny.nbody.0001.h5"))
     assert fattrs["time"] == pytest.approx(attrs["time"] + 200.0)
     np.testing.assert_allclose(float(jnp.sum(fin.m)), float(jnp.sum(h.m)), rtol=1e-13)
     assert "M_LR_ls2012" in json.load(open(os.path.join(out, "outcome.json")))

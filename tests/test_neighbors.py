@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import neighbors
+from jaxsph.sph import neighbors
 from jaxsph.space import Space, periodic_box
 
 

@@ -20,8 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import config, fragments, neighbors, objectives
-from jaxsph.experiment import Experiment, make_experiment
+from jaxsph.impact import config
+from jaxsph.post import fragments
+from jaxsph.sph import neighbors
+from jaxsph.fit import objectives
+from jaxsph.fit.experiment import Experiment, make_experiment
 from jaxsph.space import open_space
 from jaxsph.state import make_state
 
@@ -55,7 +58,7 @@ def test_labels_equal_numpy_friends_of_friends(clusters):
     # same partition (labels may be named differently)
     pairs = {(a, b) for a, b in zip(lab, ref)}
     assert len(pairs) == len(set(lab)) == len(set(ref.tolist()))
-    D = np.asarray(st.damage) ** 3
+    D = np.asarray(st.D)
     lab_d = np.asarray(objectives.fragment_labels(st.x, st.h, st.active, nl.idx, linkable=jnp.asarray(D < 0.5)))
     ref_d = fragments.friends_of_friends(np.asarray(st.x), np.asarray(st.h), damage=D, damage_threshold=0.5)
     assert len({(a, b) for a, b in zip(lab_d, ref_d)}) == len(set(ref_d.tolist())) == len(set(lab_d.tolist()))
@@ -67,7 +70,7 @@ def test_bound_clump_tends_to_the_discrete_estimate(clusters):
     st, nl = clusters
     m = np.asarray(st.m) * 1e3  # heavy enough that gravity binds the main clump, not everything
     lab = objectives.fragment_labels(st.x, st.h, st.active, nl.idx)
-    seed = objectives.largest_fragment(lab, jnp.asarray(m))
+    seed = objectives.largest_group(lab, jnp.asarray(m))
     bound, m_b, _ = fragments.bound_mass(np.asarray(st.x), np.asarray(st.v), m, np.asarray(seed),
                                          softening=np.asarray(st.h))
     scale = G * m.sum() / 10.0

@@ -4,7 +4,10 @@ import math
 
 import pytest
 
-from jaxsph import config, energetics, materials, qstar
+from jaxsph.impact import config
+from jaxsph.post import energetics
+from jaxsph.materials import library as materials
+from jaxsph.fit import qstar
 
 
 def test_regime_rule_follows_ba99_terms():

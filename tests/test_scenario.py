@@ -7,8 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import config, energetics, gravity, lattice, runner, scenario
-from jaxsph.materials import MaterialSet, material
+from jaxsph.impact import config, scenario
+
+from jaxsph.impact import model as impact_model
+from jaxsph.post import energetics
+from jaxsph import gravity as gravity
+from jaxsph import lattice
+from jaxsph.materials.library import MaterialSet, material
 
 BASALT = MaterialSet((material("basalt"),))
 MESH_RMS_MAX = 0.02
@@ -16,7 +21,7 @@ MESH_RMS_MAX = 0.02
 
 def test_seed_preset_energetics():
     # the seed's case: Q/Q*_D = 9.837 (reference-data.md section 0); 1 % as the issue asks
-    p = runner.plan(config.validate(config.preset("seed-1km")), "")
+    p = impact_model.plan(config.validate(config.preset("seed-1km")), "")
     e = p.energetics
     assert e["Q_over_QstarD"] == pytest.approx(9.837, rel=0.01)
     assert e["Q"] == pytest.approx(5065.3, rel=1e-3)

@@ -7,11 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import fracture, lattice, neighbors, solid, tensor
-from jaxsph.equations import ArtificialStress, Hydro
-from jaxsph.materials import MaterialSet, elastic_solid, material
-from jaxsph.rheology import Rheology
-from jaxsph.solid import Solid
+from jaxsph.solids import fracture, solid, tensor
+from jaxsph import lattice
+from jaxsph.sph import neighbors
+from jaxsph.sph.equations import ArtificialStress, Hydro
+from jaxsph.materials.library import MaterialSet, elastic_solid, material
+from jaxsph.solids.rheology import Rheology
+from jaxsph.solids.solid import Solid
 from jaxsph.state import make_state
 
 OMEGA = 0.3
@@ -112,8 +114,9 @@ def test_conductivity_and_viscosity_switch_act_in_solids():
     """Price (2008) conductivity and the Balsara switch, chosen in a config, reach the solid
     RHS (before issue 14 ``Solid`` ignored both): the conductive heat sums to zero (it only
     moves u), total energy and momentum stay exact, and the switch factor lies in [0, 1]."""
-    from jaxsph import config, runner
-    from jaxsph.equations import ArtificialConductivity, BalsaraSwitch
+    from jaxsph.impact import config
+    from jaxsph.impact import model as impact_model
+    from jaxsph.sph.equations import ArtificialConductivity, BalsaraSwitch
 
     st = cloud()
     st = dataclasses.replace(st, u=jnp.asarray(np.random.default_rng(5).uniform(0, 1.0, st.n)))
@@ -139,7 +142,7 @@ def test_conductivity_and_viscosity_switch_act_in_solids():
             assert float(jnp.max(jnp.abs(d.v - d0.v))) > 0.0
     raw = config.preset("seed-1km", particles=200)
     raw.setdefault("physics", {}).update(conductivity=0.5, conductivity_signal="velocity", viscosity_switch="balsara")
-    model = runner.model_of(config.validate(raw), runner.materials_of(config.validate(raw)), 1.0)
+    model = impact_model.model_of(config.validate(raw), impact_model.materials_of(config.validate(raw)), 1.0)
     assert model.conductivity.alpha == 0.5 and model.conductivity.signal == "velocity"
     assert isinstance(model.viscosity_switch, BalsaraSwitch)
     raw["physics"]["viscosity_switch"] = "cullen"
@@ -149,7 +152,7 @@ def test_conductivity_and_viscosity_switch_act_in_solids():
 
 def test_stress_force_with_zero_deviator_equals_the_hydro_pressure_force():
     # without viscosity: the solid's viscosity uses the longitudinal sound speed
-    from jaxsph.equations import MonaghanViscosity
+    from jaxsph.sph.equations import MonaghanViscosity
 
     st = dataclasses.replace(cloud(), S=jnp.zeros((300, 3, 3)))
     mats = MaterialSet((elastic_solid(1.0, 0.5),))

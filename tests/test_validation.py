@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from jaxsph import lattice
-from jaxsph.eos import IdealGas
-from jaxsph.equations import Hydro
-from jaxsph.integrate import make_stepper
-from jaxsph.materials import Material, MaterialSet, material
-from jaxsph.simulate import SimulationError, simulate
+from jaxsph.materials.eos import IdealGas
+from jaxsph.sph.equations import Hydro
+from jaxsph.sph.integrate import make_stepper
+from jaxsph.materials.library import Material, MaterialSet, material
+from jaxsph.sph.simulate import SimulationError, simulate
 from jaxsph.state import make_state
 
 X = np.zeros((4, 3))

@@ -18,7 +18,7 @@ Norms, tolerances and why:
 
 import pytest
 
-from jaxsph.cli import RINGS_ENERGY_MAX, RINGS_STRAY_FRACTION, ROD_SPEED_MAX, ROTATION_LZ_PER_TURN
+from jaxsph.verify.verdicts import RINGS_ENERGY_MAX, RINGS_STRAY_FRACTION, ROD_SPEED_MAX, ROTATION_LZ_PER_TURN
 from jaxsph.verify import run_rings, run_rod, run_rotation
 
 

@@ -12,10 +12,10 @@ import os
 
 import numpy as np
 
-from ..integrate import make_stepper
-from ..io import SnapshotWriter
-from ..simulate import simulate
-from ..plotting import pyplot
+from jaxsph.sph.integrate import make_stepper
+from jaxsph.io import SnapshotWriter
+from jaxsph.sph.simulate import simulate
+from jaxsph.plotting import pyplot, save_figure
 
 
 def _run(model, state, t_end, out_dir, name, integrator, progress, n_outputs=2):
@@ -28,7 +28,7 @@ def _run(model, state, t_end, out_dir, name, integrator, progress, n_outputs=2):
 
 def _finish(out_dir, name, result, fig):
     if out_dir:
-        fig.savefig(os.path.join(out_dir, f"{name}.png"), dpi=120)
+        save_figure(fig, os.path.join(out_dir, f"{name}.png"))
         with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
             json.dump(result, f, indent=2)
     import matplotlib.pyplot as plt
@@ -44,7 +44,7 @@ def run_sod(dx: float = 1 / 80, out_dir: str | None = None, integrator: str = "p
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from . import sod
+    from jaxsph.verify import sod
 
     model, state = sod.setup(dx)
     final, info, paths = _run(model, state, sod.T_END, out_dir, "sod", integrator, progress)
@@ -70,7 +70,7 @@ def run_sedov(n: int = 32, out_dir: str | None = None, integrator: str = "predic
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from . import sedov, sedov_solution
+    from jaxsph.verify import sedov, sedov_solution
 
     model, state = sedov.setup(n)
     final, info, paths = _run(model, state, sedov.T_END, out_dir, "sedov", integrator, progress)
@@ -122,7 +122,7 @@ class _Outputs:
 def run_rod(nx: int = 40, out_dir: str | None = None, integrator: str = "predictor_corrector",
             progress: bool = True) -> dict:
     """Elastic P wave in a laterally periodic bar; see ``verify.rod``."""
-    from . import rod
+    from jaxsph.verify import rod
 
     plt = pyplot()
     model, state = rod.setup(nx)
@@ -149,7 +149,7 @@ def run_rod(nx: int = 40, out_dir: str | None = None, integrator: str = "predict
 def run_rotation(turns: float = 2.0, out_dir: str | None = None, integrator: str = "predictor_corrector",
                  progress: bool = True, correction: bool = True) -> dict:
     """Rigidly spinning elastic sphere; see ``verify.rotation``."""
-    from . import rotation
+    from jaxsph.verify import rotation
 
     plt = pyplot()
     model, state = rotation.setup(correction=correction)
@@ -183,8 +183,8 @@ def run_rotation(turns: float = 2.0, out_dir: str | None = None, integrator: str
 def run_rings(dx: float = 0.1, t_end: float = 180.0, out_dir: str | None = None,
               integrator: str = "predictor_corrector", progress: bool = True, dim: int = 2) -> dict:
     """Colliding rubber rings; see ``verify.rings``."""
-    from ..fragments import friends_of_friends
-    from . import rings
+    from jaxsph.post.fragments import friends_of_friends
+    from jaxsph.verify import rings
 
     plt = pyplot()
     model, state, body = rings.setup(dx, dim=dim)
@@ -254,9 +254,9 @@ def run_bar(out_dir: str | None = None, integrator: str = "predictor_corrector",
             t_end: float = 8.0) -> dict:
     """Brittle bar pulled apart; see ``verify.bar``.  Checks the fracture model's own
     statements at every output and writes all solid datasets."""
-    from .. import fracture as frac
-    from .. import tensor
-    from . import bar
+    from jaxsph.solids import fracture as frac
+    from jaxsph.solids import tensor
+    from jaxsph.verify import bar
 
     plt = pyplot()
     model, state, mat = bar.setup()
@@ -268,7 +268,7 @@ def run_bar(out_dir: str | None = None, integrator: str = "predictor_corrector",
     def measure(s):
         p, _ = model.materials.pressure_and_sound_speed(s.material, s.rho, s.u)
         sig = model.stress(s, p)
-        D = np.asarray(s.damage) ** 3
+        D = np.asarray(s.D)
         strain = np.asarray(frac.local_strain(sig, model.damage_of(s), model.params(s)["young"]))
         rows.append((D, strain, np.asarray(s.n_active), np.asarray(tensor.largest_eigenvalue(sig))))
         return float(D.mean())
@@ -300,3 +300,6 @@ def run_bar(out_dir: str | None = None, integrator: str = "predictor_corrector",
     a2.set(xlabel="t", ylabel="mean D", title=f"pulled bar, weakest flaw at strain {eps_min:.2e}")
     fig.tight_layout()
     return _finish(out_dir, "bar", result, fig)
+
+
+__all__ = ["run_sod", "run_sedov", "run_rod", "run_rotation", "run_rings", "run_bar"]

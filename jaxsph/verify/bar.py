@@ -18,10 +18,11 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .. import fracture, lattice, solid
-from ..materials import MaterialSet, elastic_solid
-from ..solid import Solid
-from ..state import make_state
+from jaxsph.solids import fracture, solid
+from jaxsph import lattice
+from jaxsph.materials.library import MaterialSet, elastic_solid
+from jaxsph.solids.solid import Solid
+from jaxsph.state import make_state
 
 K, MU, RHO0 = 1.0, 0.5, 1.0
 WEIBULL_M = 6.0

@@ -1,5 +1,5 @@
 """Colliding rubber rings (Monaghan 2000; Gray, Monaghan & Swift 2001; the
-miluphcuda test_cases/colliding_rings setup, physics-notes 10).
+miluphcuda test_cases/colliding_rings setup).
 
 Two rings, inner radius 3, outer radius 4, centres at x = -+5 (gap 2), moving
 towards each other at v_x = +-0.059 (about 0.05 of the longitudinal speed).
@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import solid
-from ..equations import ArtificialStress, MonaghanViscosity, TimeStepCriteria
-from ..kernels import CubicSpline
-from ..materials import MaterialSet, elastic_solid
-from ..solid import Solid
-from ..space import Space
-from ..state import make_state
+from jaxsph.solids import solid
+from jaxsph.sph.equations import ArtificialStress, MonaghanViscosity, TimeStepCriteria
+from jaxsph.kernels import CubicSpline
+from jaxsph.materials.library import MaterialSet, elastic_solid
+from jaxsph.solids.solid import Solid
+from jaxsph.space import Space
+from jaxsph.state import make_state
 
 R_IN, R_OUT, CENTRE, SPEED = 3.0, 4.0, 5.0, 0.059
 K, MU, RHO0 = 1.0, 0.22, 1.0

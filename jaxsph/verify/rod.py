@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import lattice, solid
-from ..equations import MonaghanViscosity, TimeStepCriteria
-from ..materials import MaterialSet, elastic_solid
-from ..solid import Solid
-from ..space import periodic_box
-from ..state import make_state
+from jaxsph import lattice
+from jaxsph.solids import solid
+from jaxsph.sph.equations import MonaghanViscosity, TimeStepCriteria
+from jaxsph.materials.library import MaterialSet, elastic_solid
+from jaxsph.solids.solid import Solid
+from jaxsph.space import periodic_box
+from jaxsph.state import make_state
 
 K, MU, RHO0 = 1.0, 0.5, 1.0
 LENGTH = 1.0

@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import solid
-from ..equations import TimeStepCriteria
-from ..materials import MaterialSet, elastic_solid
-from ..solid import Solid
-from ..state import make_state
+from jaxsph.solids import solid
+from jaxsph.sph.equations import TimeStepCriteria
+from jaxsph.materials.library import MaterialSet, elastic_solid
+from jaxsph.solids.solid import Solid
+from jaxsph.state import make_state
 
 OMEGA = 2 * np.pi / 100.0
 RADIUS = 1.0

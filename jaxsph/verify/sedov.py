@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import lattice
-from ..equations import Hydro, MonaghanViscosity, TimeStepCriteria
-from ..kernels import CubicSpline
-from ..materials import MaterialSet, gas
-from ..space import periodic_box
-from ..state import make_state
-from . import sedov_solution
+from jaxsph import lattice
+from jaxsph.sph.equations import Hydro, MonaghanViscosity, TimeStepCriteria
+from jaxsph.kernels import CubicSpline
+from jaxsph.materials.library import MaterialSet, gas
+from jaxsph.space import periodic_box
+from jaxsph.state import make_state
+from jaxsph.verify import sedov_solution
 
 GAMMA = 5.0 / 3.0
 E_BLAST = 1.0

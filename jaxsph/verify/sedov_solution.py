@@ -14,7 +14,7 @@ integrated inward from the strong-shock values at xi = 1
     xi0 = [4 pi delta^2 I]^(-1/5),   I = int_0^1 (G U^2/2 + P/(gamma-1)) xi^2 dxi.
 
 Published values: xi0 = 1.15167 (gamma = 5/3; Kim & Ostriker 2015) and
-1.0312 (gamma = 1.4), reference-data.md section 7.
+1.0312 (gamma = 1.4; miluphcuda's test_cases/sedov/sedovAnalytical.py).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ Riemann solution, over particles with |x| < 0.4,
 
 Options (all off by default, the verified baseline): ``conductivity`` = alpha_u
 of the Price (2008) artificial conductivity with signal speed ``signal``, and
-``balsara`` for the Balsara (1995) viscosity switch (``jaxsph.equations``).
+``balsara`` for the Balsara (1995) viscosity switch (``jaxsph.sph.equations``).
 ``run`` evolves one configuration without snapshots or figures (the
 convergence benchmark and the tests use it).
 """
@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import lattice
-from ..equations import ArtificialConductivity, BalsaraSwitch, Hydro, MonaghanViscosity, TimeStepCriteria
-from ..materials import MaterialSet, gas
-from ..space import periodic_box
-from ..state import make_state
-from . import riemann
+from jaxsph import lattice
+from jaxsph.sph.equations import ArtificialConductivity, BalsaraSwitch, Hydro, MonaghanViscosity, TimeStepCriteria
+from jaxsph.materials.library import MaterialSet, gas
+from jaxsph.space import periodic_box
+from jaxsph.state import make_state
+from jaxsph.verify import riemann
 
 GAMMA = 1.4
 LEFT = (1.0, 0.0, 1.0)
@@ -60,8 +60,8 @@ def setup(dx: float = 0.01, conductivity: float | None = None, signal: str = "pr
 def run(dx: float = 1 / 80, integrator: str = "predictor_corrector", progress: bool = False, **options) -> dict:
     """Evolve to T_END with ``setup(dx, **options)``; returns L1, particle and step counts, wall time [s]
     and the final state."""
-    from ..integrate import make_stepper
-    from ..simulate import simulate
+    from jaxsph.sph.integrate import make_stepper
+    from jaxsph.sph.simulate import simulate
 
     model, state = setup(dx, **options)
     final, info = simulate(model, make_stepper(integrator), state, T_END, progress=progress)

@@ -1,0 +1,229 @@
+"""Q*_D by bisection: the specific impact energy that leaves half the mass in the largest remnant.
+
+Benz & Asphaug (1999, "BA99") define the catastrophic-disruption threshold Q*_D as the
+specific energy Q = m_p v^2 / (2 M_t) at which the largest remnant holds M_LR/M_tot = 0.5.
+``find_qstar`` measures it with jaxsph for one target radius, speed and angle: each trial is
+an impact (``runner.run`` of a config built here) with the projectile sized for a chosen
+ratio q = Q / Q*_D,BA99(R); M_LR/M_tot is measured at the end of the fragmentation phase;
+bisection in ln q brackets M_LR/M_tot = 0.5, and the answer is the ln-linear interpolation
+between the last bracket ends, Q*_D = q* Q*_D,BA99.
+
+How M_LR is measured, by regime (chosen from BA99's own law, so the rule is stated before
+any run): where the gravity term B rho R^b is below ``GRAVITY_SHARE`` (10 %) of BA99's Q*_D
+at R the target is in the strength regime and M_LR is the largest *intact* fragment (a
+friends-of-friends group of particles with D < 0.5, the threshold of
+``objectives.intact_weight``): fractured material is dust that gravity cannot hold. Above
+it, self-gravity is switched on in the SPH phase (direct sum) and M_LR is the BA99 iterated
+bound mass around the largest friends-of-friends body at the end of the fragmentation
+phase -- SPH alone plus the bound-mass estimate, not the N-body reaccumulation (which
+``jaxsph impact`` runs; at Q ~ Q*_D the bound-mass estimate and the reaccumulated M_LR of
+the qstar-1km preset agreed to 1 %: 75 % and 74 %, README).
+
+Outputs (``out_dir``): ``trials/NNN/`` (each trial's run directory), ``qstar.csv`` (one row
+per trial: radius, speed, q, Q, M_LR/M_tot, regime), ``qstar.json`` (per radius: Q*_D, the
+BA99 value, their ratio, the particle count and bracket) and ``qstar.png`` (the measured
+Q*_D over BA99's curve).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from jaxsph.post import analysis, energetics
+from jaxsph.fit import law_reference
+from jaxsph import io
+from jaxsph.impact import runner
+from jaxsph.impact.model import snapshot_inputs
+from jaxsph.impact import config as _config
+from jaxsph.materials import library as _materials
+from jaxsph.io import atomic_write, write_csv
+
+log = logging.getLogger("jaxsph.fit.qstar")
+
+GRAVITY_SHARE = 0.1  # gravity term of BA99's law above this share of Q*_D: gravity regime
+INTACT_DAMAGE = 0.5  # D below which a particle is intact (objectives.intact_weight's threshold)
+
+
+@dataclass(frozen=True)
+class Trial:
+    radius: float
+    speed: float
+    q: float
+    Q: float
+    m_lr: float
+    regime: str
+    run_dir: str
+
+
+def regime(material: str, radius: float, speed: float) -> tuple[str, float]:
+    """("strength" | "gravity", the gravity term's share of BA99's Q*_D at ``radius`` [m])."""
+    law = energetics.qstar_law(material, speed)
+    rho = _materials.material(material).rho0
+    strength_only = energetics.QStarLaw(law.Q0, law.a, 0.0, law.b, law.speed)
+    share = 1.0 - float(strength_only(radius, rho)) / float(law(radius, rho))
+    return ("gravity" if share > GRAVITY_SHARE else "strength"), share
+
+
+def trial_config(material: str, radius: float, speed: float, angle: float, q: float, *, particles: int,
+                 projectile_particles: int, gravity: bool, seed: int = 0) -> tuple[dict, float]:
+    """(raw run config for the trial, projectile radius [m]): a ``material`` sphere of ``radius``
+    hit at ``speed``, ``angle`` by a sphere of the same material with Q = q Q*_D,BA99(R)."""
+    mat = _materials.material(material)
+    K, mu = mat.strength.get("bulk_modulus", 0.0), mat.strength.get("shear_modulus", 0.0)
+    crossing = 2.0 * radius / math.sqrt((K + 4.0 * mu / 3.0) / mat.rho0)
+    # outputs every sound-crossing time: the auto end is checked at outputs (>= 5 crossings, settled over 2)
+    raw = {"run": {"name": "trial", "seed": seed, "output_interval": crossing},
+           "physics": {"gravity": "direct" if gravity else "off"},
+           "bodies": [{"name": "target", "material": material, "radius": float(radius), "particles": int(particles)},
+                      {"name": "projectile", "material": material, "radius": float(radius) / 30.0,
+                       "particles": int(projectile_particles)}],
+           "impact": {"target": "target", "projectile": "projectile", "speed": float(speed), "angle": float(angle)}}
+    return law_reference.member_config(raw, q)
+
+
+def measure(run_dir: str, kind: str) -> float:
+    """M_LR/M_tot at the end of the run in ``run_dir``: largest intact fragment (strength) or
+    bound mass (gravity)."""
+    last = io.snapshots(run_dir)[-1]
+    inputs = snapshot_inputs(last)
+    if kind == "strength":
+        res = analysis.analyze_snapshot(last, inputs["materials"], eta=inputs["eta"], damage_threshold=INTACT_DAMAGE)
+        return float(res["largest_remnant_fof_fraction"])
+    return float(analysis.analyze_snapshot(last, inputs["materials"], eta=inputs["eta"])["bound_mass_fraction"])
+
+
+def check_bracket(bracket) -> tuple[float, float]:
+    """The (q_lo, q_hi) bracket in units of BA99's Q*_D, validated before any run."""
+    try:
+        lo, hi = (float(b) for b in bracket)
+    except (TypeError, ValueError):
+        raise _config.ConfigError(f"--bracket = {bracket!r}: give two numbers q_lo,q_hi (Q / Q*_D,BA99)") from None
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise _config.ConfigError(f"--bracket = {lo:g},{hi:g}: need 0 < q_lo < q_hi (Q / Q*_D,BA99)")
+    return lo, hi
+
+
+def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angle: float = 45.0,
+               particles: int = 2000, projectile_particles: int = 30, bracket=(0.3, 3.0), iterations: int = 4,
+               seed: int = 0, trials: list | None = None) -> dict:
+    """Q*_D [J/kg] of ``material`` at ``radius`` [m] and ``speed`` [m/s] by bisection (module docstring).
+    Appends each :class:`Trial` to ``trials``; raises ConfigError when the bracket does not bracket 0.5."""
+    lo, hi = check_bracket(bracket)
+    if iterations < 0:
+        raise _config.ConfigError(f"--iterations = {iterations}: must be >= 0")
+    kind, share = regime(material, radius, speed)
+    law = energetics.qstar_law(material, speed)
+    qs_ba99 = float(law(radius, _materials.material(material).rho0))
+    trials = [] if trials is None else trials
+
+    def run_trial(q: float) -> float:
+        raw, _ = trial_config(material, radius, speed, angle, q, particles=particles,
+                              projectile_particles=projectile_particles, gravity=kind == "gravity", seed=seed)
+        cfg = _config.validate(copy.deepcopy(raw))
+        rd = os.path.join(out_dir, "trials", f"{len(trials):03d}")
+        runner.run(cfg, _config.to_text(raw), rd, progress=False)
+        m = measure(rd, kind)
+        trials.append(Trial(radius, speed, q, q * qs_ba99, m, kind, rd))
+        log.info("R = %g m, v = %g m/s: Q/Q*_D,BA99 = %.4g -> M_LR/M_tot = %.4f (%s regime)", radius, speed, q, m,
+                 kind)
+        return m
+
+    m_lo, m_hi = run_trial(lo), run_trial(hi)
+    if not (m_lo > 0.5 > m_hi):
+        raise _config.ConfigError(
+            f"--bracket = {lo:g},{hi:g} does not bracket M_LR/M_tot = 0.5 at R = {radius:g} m: "
+            f"M_LR/M_tot = {m_lo:.3f} at q = {lo:g} and {m_hi:.3f} at q = {hi:g} (need > 0.5, then < 0.5); "
+            "widen it")
+    for _ in range(iterations):
+        mid = math.sqrt(lo * hi)
+        m_mid = run_trial(mid)
+        if m_mid > 0.5:
+            lo, m_lo = mid, m_mid
+        else:
+            hi, m_hi = mid, m_mid
+    # ln-linear interpolation of M_LR between the bracket ends
+    w = (m_lo - 0.5) / (m_lo - m_hi)
+    q_star = math.exp(math.log(lo) + w * (math.log(hi) - math.log(lo)))
+    return {"material": material, "radius_m": radius, "speed_m_s": speed, "angle_deg": angle,
+            "particles": particles, "projectile_particles": projectile_particles, "regime": kind,
+            "gravity_share_ba99": share, "measure": "largest intact fragment (D < 0.5)" if kind == "strength"
+            else "BA99 bound mass at the end of the fragmentation phase",
+            "bracket_final": [lo, hi], "M_LR_at_bracket": [m_lo, m_hi], "q_star": q_star,
+            "QstarD_J_per_kg": q_star * qs_ba99, "QstarD_ba99_J_per_kg": qs_ba99,
+            "ratio_to_ba99": q_star, "within_factor_1p5": bool(1 / 1.5 <= q_star <= 1.5)}
+
+
+def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
+    """``find_qstar`` for every radius x speed; writes qstar.csv, qstar.json and qstar.png."""
+    if os.path.exists(out_dir) and os.listdir(out_dir):
+        raise runner.RunError(f"output directory {out_dir!r} is not empty")
+    for r in radii:
+        if not (r > 0 and math.isfinite(r)):
+            raise _config.ConfigError(f"--radii: {r!r} is not a positive radius (m)")
+    for v in speeds:
+        if not (v > 0 and math.isfinite(v)):
+            raise _config.ConfigError(f"--speeds: {v!r} is not a positive speed (m/s)")
+    for v in speeds:
+        energetics.qstar_law(material, v)  # a material without a BA99 law fails here, before any run
+    check_bracket(kw.get("bracket", (0.3, 3.0)))
+    os.makedirs(out_dir, exist_ok=True)
+    trials: list[Trial] = []
+    results, missed = [], []
+    for v in speeds:
+        for r in radii:
+            try:
+                results.append(find_qstar(material, r, v, os.path.join(out_dir, f"v{v:g}_R{r:g}"), trials=trials,
+                                          **kw))
+            except _config.ConfigError as e:
+                # a bracket that misses at one radius should not cost the others their runs: the
+                # point is recorded with the reason, the sweep goes on, and the error comes at the end
+                missed.append(str(e))
+                results.append({"material": material, "radius_m": r, "speed_m_s": v, "error": str(e)})
+            _write(out_dir, trials, results)
+    plot(out_dir, material, [r for r in results if "error" not in r])
+    if missed:
+        raise _config.ConfigError("; ".join(missed) + f" (the other points are in {out_dir}/qstar.json)")
+    return results
+
+
+def _write(out_dir: str, trials: list[Trial], results: list[dict]) -> None:
+    def js(path):
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump(results, f, indent=2)
+
+    write_csv(os.path.join(out_dir, "qstar.csv"),
+              [[t.radius, t.speed, t.q, t.Q, t.m_lr, t.regime, os.path.relpath(t.run_dir, out_dir)] for t in trials],
+              ["radius_m", "speed_m_s", "q_over_ba99", "Q_J_per_kg", "M_LR_over_M_tot", "regime", "run_dir"])
+    atomic_write(os.path.join(out_dir, "qstar.json"), js)
+
+
+def plot(out_dir: str, material: str, results: list[dict]) -> None:
+    """Measured Q*_D [J/kg] against R [m] over BA99's curve per speed, with a factor-1.5 band."""
+    from jaxsph.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    rho = _materials.material(material).rho0
+    rr = np.logspace(-2.5, 4.5, 200)
+    for v in sorted({r["speed_m_s"] for r in results}):
+        law = energetics.qstar_law(material, v)
+        line, = ax.loglog(rr, [float(law(r, rho)) for r in rr], "-", label=f"BA99 {material}, {v / 1e3:g} km/s")
+        pts = [r for r in results if r["speed_m_s"] == v]
+        ax.loglog([p["radius_m"] for p in pts], [p["QstarD_J_per_kg"] for p in pts], "o", color=line.get_color(),
+                  label=f"jaxsph, {v / 1e3:g} km/s (target particles beside each point)")
+        for p in pts:
+            ax.annotate(str(p["particles"]), (p["radius_m"], p["QstarD_J_per_kg"]), fontsize=6,
+                        xytext=(3, 2), textcoords="offset points", color=line.get_color())
+        ax.fill_between(rr, [float(law(r, rho)) / 1.5 for r in rr], [float(law(r, rho)) * 1.5 for r in rr],
+                        color=line.get_color(), alpha=0.12, lw=0)
+    ax.set(xlabel="target radius R [m]", ylabel="Q*_D [J/kg]",
+           title="catastrophic-disruption threshold (band: factor 1.5)")
+    ax.legend(fontsize=8)
+    save_figure(fig, os.path.join(out_dir, "qstar.png"))

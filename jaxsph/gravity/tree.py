@@ -1,0 +1,347 @@
+"""A Barnes-Hut tree for the N-body phase: gravity and collision search.
+
+Structure.  Particles are sorted along a Morton (Z-order) curve and cut into
+``2**L`` buckets of ``bucket`` consecutive slots (zero-mass padding at the
+end).  Node ``(l, k)`` of a perfect binary tree over the buckets holds
+buckets ``k 2**(L-l) .. (k+1) 2**(L-l) - 1``; the Morton order keeps them
+spatially compact.  Every shape is static -- no data-dependent cell counts,
+so the build and the walks are jittable and ``vmap``-able (forward-mode
+differentiable too; reverse mode does not pass the walk's ``while_loop``,
+use the direct sum where a gradient is needed) -- and it is a bounding-volume
+hierarchy: each
+node stores the mass, centre of mass c, second moment
+Q = sum m (x - c)(x - c)^T and the radius b_max of the sphere about c that
+holds its mass-carrying members, so a poorly shaped node (a Morton jump) is
+only slower, never wrong.
+
+Gravity.  A receiver at y takes a node's multipole (monopole + quadrupole)
+
+    Phi = -G [ M/r + (3 d.Q.d - r^2 tr Q) / (2 r^5) ],   d = y - c,
+
+when r theta > b_max (Salmon & Warren's b_max criterion, ``theta`` the
+opening angle) and r - b_max >= max(eps_i, eps_node) (every member lies
+outside the softening radius, so the Newtonian expansion is exact up to its
+truncation); otherwise the node is opened, and a bucket that must be opened
+is summed directly with the softened pair law of :mod:`jaxsph.gravity.direct`.
+The walk is stackless (after a node, climb past the right children, step to
+the sibling), one node per iteration of a ``while_loop`` vmapped over a
+chunk of receivers in Morton order (neighbouring receivers open similar
+nodes).  Cost O(N log N) for a fixed theta; error against the direct sum in
+``tests/test_nbody.py`` and BENCHMARKS.md.
+
+Collision search.  :func:`contact_candidates` walks the same tree with the
+members' velocities: a node is pruned when no member can come within contact
+of the receiver during ``dt`` even at the largest relative speed the node
+allows (|x_i - c| - b_max - (|u_i - v_node| + sigma_v) dt > r_i + r_max),
+so co-moving debris costs nothing however fast it flies.  Every pair that
+can touch within the step is returned (fixed capacity, overflow reported).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxsph.constants import G_SI
+from jaxsph.gravity.direct import _pair
+
+MORTON_BITS = 10  # per axis: int32 keys; the order only affects speed, never the result
+
+
+def _spread(q):
+    q = q & 0x3FF
+    q = (q | (q << 16)) & 0x030000FF
+    q = (q | (q << 8)) & 0x0300F00F
+    q = (q | (q << 4)) & 0x030C30C3
+    return (q | (q << 2)) & 0x09249249
+
+
+def morton_order(x: Float[Array, "n 3"], active: Bool[Array, " n"]) -> Int[Array, " n"]:
+    """Indices sorting the active particles along a Z-order curve (inactive last)."""
+    big = jnp.finfo(x.dtype).max
+    lo = jnp.min(jnp.where(active[:, None], x, big), axis=0)
+    hi = jnp.max(jnp.where(active[:, None], x, -big), axis=0)
+    size = jnp.maximum(jnp.max(hi - lo), jnp.finfo(x.dtype).tiny)
+    scale = (2**MORTON_BITS - 1) / size
+    q = jnp.clip(jnp.floor((x - lo) * scale), 0, 2**MORTON_BITS - 1).astype(jnp.int32)
+    key = _spread(q[:, 0]) | (_spread(q[:, 1]) << 1) | (_spread(q[:, 2]) << 2)
+    key = jnp.where(active, key, jnp.iinfo(jnp.int32).max)
+    return jnp.argsort(key, stable=True).astype(jnp.int32)
+
+
+def _sym6(s, w):
+    """sum_j w_j s_j s_j^T over the last-but-one axis as (xx, yy, zz, xy, xz, yz)."""
+    return jnp.stack([jnp.sum(w * s[..., 0] * s[..., 0], -1), jnp.sum(w * s[..., 1] * s[..., 1], -1),
+                      jnp.sum(w * s[..., 2] * s[..., 2], -1), jnp.sum(w * s[..., 0] * s[..., 1], -1),
+                      jnp.sum(w * s[..., 0] * s[..., 2], -1), jnp.sum(w * s[..., 1] * s[..., 2], -1)], -1)
+
+
+def _qdot(q, d):
+    """Q.d for Q stored as (xx, yy, zz, xy, xz, yz)."""
+    return jnp.stack([q[..., 0] * d[..., 0] + q[..., 3] * d[..., 1] + q[..., 4] * d[..., 2],
+                      q[..., 3] * d[..., 0] + q[..., 1] * d[..., 1] + q[..., 5] * d[..., 2],
+                      q[..., 4] * d[..., 0] + q[..., 5] * d[..., 1] + q[..., 2] * d[..., 2]], -1)
+
+
+class Tree(eqx.Module):
+    """The sorted particles and the node moments, levels 0..L concatenated
+    (node (l, k) at index 2**l - 1 + k).  Positions in m, masses in kg."""
+
+    order: Int[Array, " p"]      # slot -> particle index (n for padding)
+    x: Float[Array, "p 3"]
+    m: Float[Array, " p"]        # zero for padding and inactive particles
+    eps: Float[Array, " p"]      # softening radius (uniform sphere), m
+    com: Float[Array, "nodes 3"]
+    mass: Float[Array, " nodes"]
+    bmax: Float[Array, " nodes"]
+    eps_max: Float[Array, " nodes"]
+    quad: Float[Array, "nodes 6"]
+    levels: int = eqx.field(static=True)
+    bucket: int = eqx.field(static=True)
+
+    @property
+    def n_buckets(self) -> int:
+        return 2**self.levels
+
+
+def _combine(a, b):
+    """Parent moments from two children's (mass, com, bmax, quad, eps_max)."""
+    (m1, c1, b1, q1, e1), (m2, c2, b2, q2, e2) = a, b
+    mt = m1 + m2
+    safe = jnp.where(mt > 0, mt, 1.0)
+    c = jnp.where((mt > 0)[..., None], (m1[..., None] * c1 + m2[..., None] * c2) / safe[..., None],
+                  0.5 * (c1 + c2))
+    d1, d2 = c1 - c, c2 - c
+    bm = jnp.maximum(jnp.where(m1 > 0, jnp.linalg.norm(d1, axis=-1) + b1, 0.0),
+                     jnp.where(m2 > 0, jnp.linalg.norm(d2, axis=-1) + b2, 0.0))
+    q = q1 + q2 + _sym6(d1[..., None, :], m1[..., None]) + _sym6(d2[..., None, :], m2[..., None])
+    return mt, c, bm, q, jnp.maximum(e1, e2)
+
+
+def levels_for(n: int, bucket: int) -> int:
+    return max(0, (max(1, -(-n // bucket)) - 1).bit_length())
+
+
+def build(x: Float[Array, "n 3"], m: Float[Array, " n"], eps: Float[Array, " n"], active: Bool[Array, " n"],
+          bucket: int = 8) -> Tree:
+    """Sort the particles and accumulate the node moments bottom-up (jittable)."""
+    n = x.shape[0]
+    L = levels_for(n, bucket)
+    nb = 2**L
+    p = nb * bucket
+    order = morton_order(x, active)
+    order = jnp.concatenate([order, jnp.full((p - n,), n, jnp.int32)])
+    # padding sits on the last real particle with zero mass: it never widens a node
+    src = jnp.minimum(order, n - 1)
+    xs = x[src]
+    ms = jnp.where(order < n, jnp.where(active, m, 0.0)[src], 0.0)
+    es = jnp.where(order < n, eps[src], 0.0)
+    xb, mb, eb = xs.reshape(nb, bucket, 3), ms.reshape(nb, bucket), es.reshape(nb, bucket)
+    mt = jnp.sum(mb, -1)
+    safe = jnp.where(mt > 0, mt, 1.0)
+    c = jnp.where((mt > 0)[:, None], jnp.sum(mb[..., None] * xb, 1) / safe[:, None], jnp.mean(xb, 1))
+    s = xb - c[:, None, :]
+    carrying = mb > 0
+    bm = jnp.max(jnp.where(carrying, jnp.linalg.norm(s, axis=-1), 0.0), -1)
+    em = jnp.max(jnp.where(carrying, eb, 0.0), -1)
+    level = (mt, c, bm, _sym6(s, mb), em)
+    stack = [level]
+    for _ in range(L):
+        a = tuple(v[0::2] for v in level)
+        b = tuple(v[1::2] for v in level)
+        level = _combine(a, b)
+        stack.append(level)
+    stack = stack[::-1]  # root first
+    cat = [jnp.concatenate([lv[i] for lv in stack]) for i in range(5)]
+    return Tree(order=order, x=xs, m=ms, eps=es, mass=cat[0], com=cat[1], bmax=cat[2], quad=cat[3],
+                eps_max=cat[4], levels=L, bucket=bucket)
+
+
+def _next_node(l, k, descend):
+    """Stackless traversal of a perfect binary tree: (level, index, finished)."""
+    t = jax.lax.population_count(k ^ (k + 1)) - 1  # trailing one bits of k: right children to climb
+    lu = l - t
+    done = ~descend & (lu <= 0)
+    l2 = jnp.where(descend, l + 1, lu)
+    k2 = jnp.where(descend, 2 * k, (k >> t) + 1)
+    return l2, k2, done
+
+
+def walk(tree: Tree, visit_node, visit_slot, carry):
+    """Depth-first walk, root first, one step per iteration of a ``while_loop``.
+
+    ``visit_node(carry, node) -> (carry, done)``: done = True skips the subtree (the
+    node was accepted, or pruned).  A leaf that is not done is opened: its ``bucket``
+    slots are passed one per iteration to ``visit_slot(carry, slot) -> carry`` (one
+    interaction per iteration, so a vmapped walk wastes little on masked branches).
+    """
+    L, B = tree.levels, tree.bucket
+
+    def body(s):
+        l, k, j, _, c = s
+        in_leaf = j >= 0
+        node = (1 << l) - 1 + k
+        c_node, fin = visit_node(c, node)
+        c_slot = visit_slot(c, k * B + jnp.maximum(j, 0))
+        c = jax.tree_util.tree_map(lambda a, b: jnp.where(in_leaf, a, b), c_slot, c_node)
+        open_leaf = ~in_leaf & ~fin & (l == L)
+        j2 = jnp.where(in_leaf, j + 1, jnp.where(open_leaf, 0, -1))
+        leaf_done = j2 >= B
+        move = (in_leaf & leaf_done) | (~in_leaf & ~open_leaf)
+        descend = ~in_leaf & ~fin & (l < L)
+        l2, k2, done = _next_node(l, k, descend)
+        l2, k2 = jnp.where(move, l2, l), jnp.where(move, k2, k)
+        return l2, k2, jnp.where(move, -1, j2), move & done, c
+
+    z = jnp.int32(0)
+    return jax.lax.while_loop(lambda s: ~s[3], body, (z, z, jnp.int32(-1), jnp.array(False), carry))[4]
+
+
+def _over_receivers(tree: Tree, fn, n: int, chunk: int):
+    """``fn(slot)`` for the n particle slots in Morton-order chunks; results in particle order."""
+    chunk = min(chunk, n)
+    m_pad = -(-n // chunk) * chunk
+    slots = jnp.minimum(jnp.arange(m_pad, dtype=jnp.int32), n - 1).reshape(-1, chunk)
+    out = jax.lax.map(jax.vmap(fn), slots)
+    dest = tree.order[:n]
+    return jax.tree_util.tree_map(
+        lambda a: jnp.zeros((n,) + a.shape[2:], a.dtype).at[dest].set(a.reshape((m_pad,) + a.shape[2:])[:n]), out)
+
+
+class TreeGravity(eqx.Module):
+    """Barnes-Hut gravity with quadrupoles; the softening follows :class:`gravity.DirectGravity`
+    (uniform spheres of radius ``softening * h``, pair radius (eps_i + eps_j)/2).
+
+    Per receiver the walk accepts a node's multipole when r theta > b_max and
+    r - b_max >= max(eps_i, eps_node), and sums the particles of a leaf it must open
+    directly.  The field is computed at the active particles (inactive ones get zeros).
+    """
+
+    G: float = G_SI
+    softening: float = 1.0
+    theta: float = 0.5
+    bucket: int = eqx.field(static=True, default=8)
+    chunk: int = eqx.field(static=True, default=1024)
+
+    def tree(self, x, m, h, active) -> Tree:
+        return build(x, m, self.softening * h, active, self.bucket)
+
+    def field(self, x: Float[Array, "n 3"], m: Float[Array, " n"], h: Float[Array, " n"],
+              active: Bool[Array, " n"]) -> tuple[Float[Array, "n 3"], Float[Array, " n"]]:
+        """(acceleration [m s^-2], potential [J/kg]) at the active particles."""
+        return self.field_from(self.tree(x, m, h, active), x.shape[0])
+
+    def field_from(self, tree: Tree, n: int):
+        theta = self.theta
+        dtype = tree.x.dtype
+
+        def receiver(slot):
+            y, ei = tree.x[slot], tree.eps[slot]
+            alive = tree.m[slot] > 0
+
+            def visit_node(c, node):
+                acc, pot = c
+                D = tree.com[node] - y
+                M = tree.mass[node]
+                r2 = jnp.sum(D * D)
+                r = jnp.sqrt(r2)
+                b = tree.bmax[node]
+                fin = (M <= 0) | ~alive | ((r * theta > b) & (r - b >= jnp.maximum(ei, tree.eps_max[node])))
+                use = fin & (M > 0) & alive
+                r2 = jnp.where(use, r2, 1.0)
+                inv2 = 1.0 / r2
+                inv1 = jnp.sqrt(inv2)
+                q = tree.quad[node]
+                qd = _qdot(q, D)
+                dqd = jnp.sum(D * qd)
+                tr = q[0] + q[1] + q[2]
+                inv5 = inv1 * inv2 * inv2
+                a = M * D * inv1 * inv2 - (3.0 * qd - 7.5 * dqd * inv2 * D + 1.5 * tr * D) * inv5
+                p = -M * inv1 - (3.0 * dqd - r2 * tr) * 0.5 * inv5
+                return (acc + jnp.where(use, a, 0.0), pot + jnp.where(use, p, 0.0)), fin
+
+            def visit_slot(c, sl):
+                acc, pot = c
+                a, p = _pair(y[None], ei[None], tree.x[sl][None], tree.m[sl][None], tree.eps[sl][None],
+                             jnp.reshape(sl == slot, (1, 1)))
+                return acc + a[0], pot + p[0]
+
+            return walk(tree, visit_node, visit_slot, (jnp.zeros(3, dtype), jnp.zeros((), dtype)))
+
+        acc, pot = _over_receivers(tree, receiver, n, self.chunk)
+        return acc * self.G, pot * self.G
+
+    def acceleration(self, x, m, h, active):
+        return self.field(x, m, h, active)[0]
+
+
+class Motion(eqx.Module):
+    """Per-node velocity bounds for the collision search (same layout as the tree's nodes)."""
+
+    n: int = eqx.field(static=True)
+    v: Float[Array, "p 3"]        # sorted velocities
+    r: Float[Array, " p"]         # sorted radii
+    vmean: Float[Array, "nodes 3"]
+    vsig: Float[Array, " nodes"]  # max |v_j - vmean| over members
+    rmax: Float[Array, " nodes"]
+
+
+def motion(tree: Tree, v: Float[Array, "n 3"], r: Float[Array, " n"]) -> Motion:
+    n = v.shape[0]
+    src = jnp.minimum(tree.order, n - 1)
+    carrying = tree.m > 0
+    vs = jnp.where(carrying[:, None], v[src], 0.0)
+    rs = jnp.where(carrying, r[src], 0.0)
+    nb, B = tree.n_buckets, tree.bucket
+    vb, cb = vs.reshape(nb, B, 3), carrying.reshape(nb, B)
+    cnt = jnp.sum(cb, -1)
+    vm = jnp.sum(vb, 1) / jnp.maximum(cnt, 1)[:, None]
+    vsg = jnp.max(jnp.where(cb, jnp.linalg.norm(vb - vm[:, None], axis=-1), 0.0), -1)
+    rm = jnp.max(rs.reshape(nb, B), -1)
+    levels = [(cnt, vm, vsg, rm)]
+    for _ in range(tree.levels):
+        (c1, v1, s1, r1), (c2, v2, s2, r2) = [tuple(a[o::2] for a in levels[-1]) for o in (0, 1)]
+        ct = c1 + c2
+        vt = (c1[:, None] * v1 + c2[:, None] * v2) / jnp.maximum(ct, 1)[:, None]
+        st = jnp.maximum(jnp.where(c1 > 0, jnp.linalg.norm(v1 - vt, axis=-1) + s1, 0.0),
+                         jnp.where(c2 > 0, jnp.linalg.norm(v2 - vt, axis=-1) + s2, 0.0))
+        levels.append((ct, vt, st, jnp.maximum(r1, r2)))
+    levels = levels[::-1]
+    return Motion(n=n, v=vs, r=rs, vmean=jnp.concatenate([lv[1] for lv in levels]),
+                  vsig=jnp.concatenate([lv[2] for lv in levels]), rmax=jnp.concatenate([lv[3] for lv in levels]))
+
+
+def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 256):
+    """Every pair of active spheres that can come within contact during ``dt`` moving in
+    straight lines (the pair lower bound |x_i - x_j| - |v_i - v_j| dt < r_i + r_j).
+
+    Returns (idx (n, capacity) in particle order, padded with the particle itself;
+    count (n,); overflow: some particle has more than ``capacity`` candidates -- the
+    caller shortens dt).
+    """
+    n = mo.n
+    lanes = jnp.arange(capacity)
+
+    def receiver(slot):
+        y, u, ri = tree.x[slot], mo.v[slot], mo.r[slot]
+        alive = tree.m[slot] > 0
+        me = tree.order[slot]
+
+        def visit_node(c, node):
+            gap = (jnp.linalg.norm(y - tree.com[node]) - tree.bmax[node]
+                   - (jnp.linalg.norm(u - mo.vmean[node]) + mo.vsig[node]) * dt - ri - mo.rmax[node])
+            return c, (tree.mass[node] <= 0) | ~alive | (gap > 0)
+
+        def visit_slot(c, sl):
+            lst, cnt = c
+            gap = jnp.linalg.norm(tree.x[sl] - y) - jnp.linalg.norm(mo.v[sl] - u) * dt - ri - mo.r[sl]
+            hit = (gap < 0) & (tree.m[sl] > 0) & (sl != slot)
+            lst = jnp.where(hit & (lanes == cnt), tree.order[sl], lst)
+            return lst, cnt + hit.astype(jnp.int32)
+
+        return walk(tree, visit_node, visit_slot, (jnp.full((capacity,), me, jnp.int32), jnp.int32(0)))
+
+    idx, count = _over_receivers(tree, receiver, n, chunk)
+    return idx, count, jnp.any(count > capacity)

@@ -1,0 +1,156 @@
+"""Hard spheres for the N-body phase (pkdgrav's particles): the state pytree,
+its validation and its conserved quantities (SI units).
+
+Each body is a uniform solid sphere: mass m [kg], radius r [m], position x [m],
+velocity v [m/s] and spin (angular velocity) w [rad/s]; its moment of inertia
+is I = (2/5) m r^2.  ``alive`` is False for a slot whose body has merged into
+another (static shapes: the slot stays, with zero mass).  ``aside`` marks a
+body set aside as escaping (unbound from the largest remnant's clump and
+receding): it drifts in a straight line and takes no part in gravity, collides
+only with other aside bodies, and stays in the outputs.
+``origin`` is the index of the SPH particle (or handoff fragment) the slot
+started as.
+
+Snapshots: :func:`write_spheres` and :func:`read_spheres` (schema in :mod:`jaxsph.io`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import h5py
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxsph import __version__, io
+
+INERTIA = 0.4  # I = INERTIA m r^2 for a uniform sphere
+
+
+class Spheres(eqx.Module):
+    x: Float[Array, "n 3"]
+    v: Float[Array, "n 3"]
+    m: Float[Array, " n"]
+    r: Float[Array, " n"]
+    w: Float[Array, "n 3"]
+    alive: Bool[Array, " n"]
+    aside: Bool[Array, " n"]
+    origin: Int[Array, " n"]
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def active(self) -> Bool[Array, " n"]:
+        """Bodies that feel gravity and collide."""
+        return self.alive & ~self.aside
+
+
+def make_spheres(x, v, m, r, w=None, *, alive=None, aside=None, origin=None, dtype=None) -> Spheres:
+    """Build and validate a sphere state from array-likes (errors name the field)."""
+    x = np.asarray(x, np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"spheres: 'x' must have shape (n, 3), got {x.shape}")
+    n = x.shape[0]
+
+    def vec(name, a):
+        a = np.zeros((n, 3)) if a is None else np.asarray(a, np.float64)
+        if a.shape != (n, 3):
+            raise ValueError(f"spheres: {name!r} must have shape ({n}, 3), got {a.shape}")
+        return a
+
+    def sca(name, a):
+        a = np.asarray(a, np.float64)
+        if a.shape != (n,):
+            raise ValueError(f"spheres: {name!r} must have shape ({n},), got {a.shape}")
+        return a
+
+    v, w = vec("v", v), vec("w", w)
+    m, r = sca("m", m), sca("r", r)
+    alive = np.ones(n, bool) if alive is None else np.asarray(alive, bool)
+    aside = np.zeros(n, bool) if aside is None else np.asarray(aside, bool)
+    origin = np.arange(n) if origin is None else np.asarray(origin)
+    for name, a in (("x", x), ("v", v), ("w", w), ("m", m), ("r", r)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"spheres: {name!r} has non-finite values (first at index "
+                             f"{int(np.argwhere(~np.isfinite(a))[0][0])})")
+    for name, a in (("m", m), ("r", r)):
+        bad = alive & ~(a > 0)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"spheres: {name!r} must be > 0 for every live body; body {i} has {a[i]!r} "
+                             f"({int(bad.sum())} such bodies)")
+    dt = jnp.zeros((), dtype or float).dtype
+    return Spheres(x=jnp.asarray(x, dt), v=jnp.asarray(v, dt), m=jnp.asarray(np.where(alive, m, 0.0), dt),
+                   r=jnp.asarray(np.where(alive, r, 0.0), dt), w=jnp.asarray(w, dt), alive=jnp.asarray(alive),
+                   aside=jnp.asarray(aside & alive), origin=jnp.asarray(origin, jnp.int32))
+
+
+def radius_from_mass(m, rho):
+    """Equal-volume sphere: r = (3 m / (4 pi rho))^(1/3) [m]."""
+    return (3.0 * np.asarray(m) / (4.0 * np.pi * np.asarray(rho))) ** (1.0 / 3.0)
+
+
+def select(s: Spheres, keep) -> Spheres:
+    """The bodies where ``keep`` (host-side compaction between compiled segments)."""
+    keep = np.asarray(keep, bool)
+    return dataclasses.replace(s, **{f.name: getattr(s, f.name)[keep] for f in dataclasses.fields(s)})
+
+
+def momentum(s: Spheres, mask=None) -> Float[Array, "3"]:
+    mask = s.alive if mask is None else mask
+    return jnp.sum(jnp.where(mask[:, None], s.m[:, None] * s.v, 0.0), axis=0)
+
+
+def angular_momentum(s: Spheres, mask=None) -> Float[Array, "3"]:
+    """Orbital plus spin angular momentum about the origin [kg m^2/s]."""
+    mask = s.alive if mask is None else mask
+    L = s.m[:, None] * jnp.cross(s.x, s.v) + INERTIA * (s.m * s.r**2)[:, None] * s.w
+    return jnp.sum(jnp.where(mask[:, None], L, 0.0), axis=0)
+
+
+def kinetic_energy(s: Spheres, mask=None) -> Float[Array, ""]:
+    """Translational plus spin kinetic energy [J]."""
+    mask = s.alive if mask is None else mask
+    e = 0.5 * s.m * jnp.sum(s.v * s.v, 1) + 0.5 * INERTIA * s.m * s.r**2 * jnp.sum(s.w * s.w, 1)
+    return jnp.sum(jnp.where(mask, e, 0.0))
+
+
+# -- sphere snapshots (HDF5) ---------------------------------------------------------------
+
+SPHERES_REQUIRED = ("x", "v", "m", "radius")
+
+
+def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", attrs: dict | None = None) -> str:
+    """Write a :class:`jaxsph.nbody.spheres.Spheres` atomically (schema in :mod:`jaxsph.io`'s docstring)."""
+
+    def fill(f):
+        for name, a in (("x", s.x), ("v", s.v), ("m", s.m), ("radius", s.r), ("spin", s.w),
+                        ("alive", s.alive), ("aside", s.aside), ("origin", s.origin)):
+            f.create_dataset(name, data=np.asarray(a), compression="gzip", compression_opts=4)
+        f.attrs.update({"time": float(t), "step": int(step), "code": "jaxsph", "version": __version__,
+                        "config": config, "units": "SI", "kind": "spheres"})
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+
+    return io.atomic_h5(path, fill)
+
+
+def read_spheres(path: str, dtype=None):
+    """Read a sphere snapshot: (Spheres, attrs).  Missing fields or bad values raise ValueError."""
+    with h5py.File(path, "r") as f:
+        missing = [k for k in SPHERES_REQUIRED if k not in f]
+        if missing:
+            raise ValueError(f"sphere snapshot {path}: missing datasets {missing} (need {list(SPHERES_REQUIRED)}; "
+                             f"has {sorted(f.keys())})")
+        get = lambda k, default=None: np.asarray(f[k][...]) if k in f else default
+        try:
+            s = make_spheres(get("x"), get("v"), get("m"), get("radius"), get("spin"), alive=get("alive"),
+                             aside=get("aside"), origin=get("origin"), dtype=dtype)
+        except ValueError as e:
+            raise ValueError(f"sphere snapshot {path}: {e}") from None
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return s, attrs
