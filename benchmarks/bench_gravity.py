@@ -33,7 +33,8 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", args.x64)
     import numpy as np
 
-    from jaxsph import gravity as gravity, tree
+    from jaxsph import gravity
+    from jaxsph.gravity import tree
     from jaxsph.impact import scenario
     from jaxsph.materials.library import MaterialSet, material
 

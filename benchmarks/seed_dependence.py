@@ -126,7 +126,8 @@ def nbody(cfg, text, snap, variant, nbody_end, run_dir, info, spacing):
     rc["end_time"] = float(nbody_end)
     jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
     inputs = impact_model.snapshot_inputs(snap)
-    s, hinfo = handoff.from_snapshot(snap, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"], intact_damage=rc["intact_damage"],
+    s, hinfo = handoff.from_snapshot(snap, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"],
+                                     intact_damage=rc["intact_damage"],
                                      remove_vapour=rc["remove_vapour"],
                                      vapour_energy=None if rc["vapour_energy"] == _config.AUTO else rc["vapour_energy"])
     t0 = float(hinfo["time_s"])

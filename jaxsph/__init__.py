@@ -42,6 +42,6 @@ from jaxsph.state import ParticleState, make_state
 
 __all__ = ["__version__", "G_SI", "ConfigError", "CubicSpline", "Experiment", "MaterialSet", "NBody",
            "ParticleState", "Solid", "Spheres", "analyze_run", "analyze_snapshot", "calibrate", "ensemble",
-           "find_qstar", "friends_of_friends", "load_config", "make_experiment", "make_state",
-           "make_stepper", "material", "plan", "preset", "read_snapshot", "reaccumulate_file", "run", "run_impact", "simulate",
+           "find_qstar", "friends_of_friends", "load_config", "make_experiment", "make_state", "make_stepper",
+           "material", "plan", "preset", "read_snapshot", "reaccumulate_file", "run", "run_impact", "simulate",
            "write_snapshot"]

@@ -173,7 +173,8 @@ def _analyze(args) -> int:
     from jaxsph.impact.model import run_inputs
     from jaxsph.post import analysis
 
-    summary = analysis.analyze_run(args.dir, **run_inputs(args.dir), time=args.time, link=args.link, damage_threshold=args.damage_threshold,
+    summary = analysis.analyze_run(args.dir, **run_inputs(args.dir), time=args.time, link=args.link,
+                                   damage_threshold=args.damage_threshold,
                                    plots=not args.no_plots)
     print(json.dumps(summary, indent=2, default=float))
     return 0

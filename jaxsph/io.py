@@ -32,7 +32,8 @@ impact runs add ``dt`` (mean step of the last segment, s) and
 Files are written to a temporary name in the same directory and renamed,
 so a killed run never leaves a truncated snapshot under the final name.
 
-Sphere snapshots (the N-body phase, written and read by :mod:`jaxsph.nbody.spheres`: ``NAME.handoff.h5``, ``NAME.nbody.NNNN.h5``),
+Sphere snapshots (the N-body phase, written and read by :mod:`jaxsph.nbody.spheres`:
+``NAME.handoff.h5``, ``NAME.nbody.NNNN.h5``),
 root attribute ``kind = "spheres"``, SI units, one row per body:
 
     /x, /v              (N, 3)  m, m/s
@@ -121,12 +122,14 @@ def read_csv(path: str, *, ints=()) -> list[dict]:
 
 
 SNAPSHOT_NAME = re.compile(r"\.(\d{4,})\.h5$")  # NAME.NNNN.h5
+NBODY_NAME = re.compile(r"\.nbody\.\d{4,}\.h5$")  # NAME.nbody.NNNN.h5, the N-body phase's sphere snapshots
 
 
 def snapshots(out_dir: str, name: str | None = None) -> list[str]:
-    """The SPH snapshots NAME.NNNN.h5 in ``out_dir`` (any NAME if None), in output order."""
+    """The SPH snapshots NAME.NNNN.h5 in ``out_dir`` (any NAME if None), in output order; the N-body phase's
+    NAME.nbody.NNNN.h5 beside them are not among them."""
     pat = os.path.join(out_dir, f"{name or '*'}.*.h5")
-    return sorted((p for p in glob.glob(pat) if SNAPSHOT_NAME.search(p)),
+    return sorted((p for p in glob.glob(pat) if SNAPSHOT_NAME.search(p) and not NBODY_NAME.search(p)),
                   key=lambda p: int(SNAPSHOT_NAME.search(p).group(1)))
 
 

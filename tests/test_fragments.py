@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxsph.post import fragments
-from jaxsph import gravity as gravity
+from jaxsph import gravity
 
 G = gravity.G_SI
 

@@ -6,6 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
+from jaxsph import io
 from jaxsph.io import read_snapshot, write_snapshot
 from jaxsph.state import make_state
 
@@ -75,3 +76,51 @@ def test_solid_fields_round_trip(tmp_path):
     back, attrs = read_snapshot(path)
     for name in ("S", "damage", "flaw_log_rank", "n_flaws", "n_active"):
         np.testing.assert_array_equal(np.asarray(getattr(back, name)), np.asarray(getattr(st, name)), err_msg=name)
+
+
+def test_csv_writer_round_trips_and_is_atomic(tmp_path):
+    path = tmp_path / "t.csv"
+    rows = [{"time": 0.0, "step": 0, "mass": 1.5e12}, {"time": 0.25, "step": 117, "mass": 1.5e12}]
+    io.write_csv(str(path), rows, ["time", "step", "mass"])
+    back = io.read_csv(str(path), ints=("step",))
+    assert back == rows and isinstance(back[1]["step"], int)
+    io.write_csv(str(path), [[1, "2.000000e+00"]], ["a", "b"])  # sequences keep the caller's number format
+    assert path.read_text().splitlines() == ["a,b", "1,2.000000e+00"]
+
+    class Boom(dict):
+        def __getitem__(self, k):
+            raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError, match="disk full"):
+        io.write_csv(str(path), [Boom()], ["a"])
+    assert path.read_text().splitlines() == ["a,b", "1,2.000000e+00"]  # the old file stands
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv"]  # no temporary left behind
+    assert io.read_csv(str(tmp_path / "missing.csv")) == []
+
+
+def test_snapshots_are_listed_in_output_order(tmp_path):
+    for k in (10, 2, 0, 1):
+        (tmp_path / f"run.{k:04d}.h5").write_bytes(b"")
+    (tmp_path / "run.handoff.h5").write_bytes(b"")
+    (tmp_path / "run.nbody.0001.h5").write_bytes(b"")
+    assert [os.path.basename(p) for p in io.snapshots(str(tmp_path), "run")] == \
+        ["run.0000.h5", "run.0001.h5", "run.0002.h5", "run.0010.h5"]
+
+
+def test_damage_of_is_the_cube_of_the_stored_root():
+    d = np.array([0.0, 0.5, 1.0])
+    np.testing.assert_array_equal(io.damage_of({"DIM_root_of_damage_tensile": d}), d**3)
+    np.testing.assert_array_equal(io.damage_of(d), d**3)
+    assert io.damage_of({}) is None and io.damage_of(None) is None
+
+
+def test_save_figure_writes_the_file_and_closes_the_figure(tmp_path):
+    from jaxsph.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    path = save_figure(fig, str(tmp_path / "f.png"))
+    assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert not plt.fignum_exists(fig.number)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.png"]

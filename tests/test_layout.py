@@ -81,3 +81,14 @@ def test_every_package_states_its_public_names():
         missing = [n for n in mod.__all__ if not hasattr(mod, n)]
         assert not missing, f"jaxsph.{pkg}.__all__ names missing attributes {missing}"
     assert set(jaxsph.__all__) <= set(dir(jaxsph))
+
+
+def test_both_models_satisfy_the_engines_protocol():
+    from jaxsph.materials import MaterialSet, gas, material
+    from jaxsph.solids import Solid
+    from jaxsph.sph import Hydro
+    from jaxsph.sph.model import Model
+
+    assert isinstance(Hydro(MaterialSet((gas(1.4),))), Model)
+    assert isinstance(Solid(MaterialSet((material("basalt"),))), Model)
+    assert not isinstance(object(), Model)

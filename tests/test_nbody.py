@@ -14,7 +14,7 @@ import pytest
 from jaxsph import cli
 from jaxsph.nbody import collisions as col, handoff
 from jaxsph.impact import config
-from jaxsph import gravity as gravity
+from jaxsph import gravity
 from jaxsph.nbody import reaccumulation as ra
 from jaxsph.nbody import spheres as sp
 from jaxsph.gravity import tree

@@ -11,7 +11,7 @@ from jaxsph.impact import config, scenario
 
 from jaxsph.impact import model as impact_model
 from jaxsph.post import energetics
-from jaxsph import gravity as gravity
+from jaxsph import gravity
 from jaxsph import lattice
 from jaxsph.materials.library import MaterialSet, material
 

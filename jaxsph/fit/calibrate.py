@@ -369,7 +369,8 @@ def make_loss(exp: Experiment, obs: Observation, ref: dict, weights: dict, tf: T
 def _save_checkpoint(path, it, theta, opt_state, best):
     """The iterate, the optimiser state and the best loss so far, as equinox serialises a pytree's leaves
     (written atomically)."""
-    atomic_write(path, lambda tmp: eqx.tree_serialise_leaves(tmp, (jnp.asarray(it), theta, opt_state, jnp.asarray(best))))
+    leaves = (jnp.asarray(it), theta, opt_state, jnp.asarray(best))
+    atomic_write(path, lambda tmp: eqx.tree_serialise_leaves(tmp, leaves))
 
 
 def _load_checkpoint(path, theta_template, opt_state_template):

@@ -17,7 +17,8 @@ from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet, material
 from jaxsph.post import energetics
 from jaxsph.solids.solid import Solid
-from jaxsph.sph.equations import ArtificialConductivity, ArtificialStress, BalsaraSwitch, MonaghanViscosity, TimeStepCriteria
+from jaxsph.sph.equations import (ArtificialConductivity, ArtificialStress, BalsaraSwitch, MonaghanViscosity,
+                                  TimeStepCriteria)
 
 
 def materials_of(cfg: dict) -> MaterialSet:

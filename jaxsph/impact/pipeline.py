@@ -147,7 +147,8 @@ def outcome(bodies: dict, energetics_: dict | None, out_dir: str, *, t: float, p
     io.write_csv(os.path.join(out_dir, "bodies.csv"),
                  [[k, f"{m[k]:.6e}", f"{2 * r[k]:.6e}", *(f"{a:.6e}" for a in x[k]), *(f"{a:.6e}" for a in v[k]),
                    f"{rel[k]:.6e}"] for k in range(len(m))],
-                 ["rank", "mass_kg", "diameter_m", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "speed_rel_lr_m_s"])
+                 ["rank", "mass_kg", "diameter_m", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
+                  "speed_rel_lr_m_s"])
     if plots:
         _plots(out_dir, res, 2 * r, rel, m, impact, target_diameter)
     res.update(extra or {})
@@ -220,7 +221,8 @@ def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: 
     name = cfg["run"]["name"]
     last = sph["snapshots"][-1]
     jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
-    s, hinfo = handoff.from_snapshot(last, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"], intact_damage=rc["intact_damage"],
+    s, hinfo = handoff.from_snapshot(last, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"],
+                                     intact_damage=rc["intact_damage"],
                                      remove_vapour=rc["remove_vapour"],
                                      vapour_energy=None if rc["vapour_energy"] == _config.AUTO else rc["vapour_energy"])
     t0 = float(sph["t"])

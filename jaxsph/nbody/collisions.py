@@ -263,7 +263,8 @@ def drift(s: Spheres, idx, dt, rules: CollisionRules, acc=None) -> tuple[Spheres
         resolved = jnp.sum(once, dtype=jnp.int32)
         pending = jnp.sum(has & ~mutual, dtype=jnp.int32)
         return _Passes(x0, v_new, m, r, w_new, alive, tau, surv, lost, absorbed,
-                       c.merges + jnp.sum(keep, dtype=jnp.int32), c.bounces + jnp.sum(do_b & (rows < q), dtype=jnp.int32),
+                       c.merges + jnp.sum(keep, dtype=jnp.int32),
+                       c.bounces + jnp.sum(do_b & (rows < q), dtype=jnp.int32),
                        pending, resolved, c.passes + 1, lost_a)
 
     z = jnp.int32(0)

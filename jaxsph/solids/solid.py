@@ -56,8 +56,9 @@ import jax.numpy as jnp
 
 from jaxsph.solids import fracture as frac
 from jaxsph.solids import tensor
-from jaxsph.sph.equations import (SWITCH_FIELD, ArtificialStress, CorrectionMoments, Hydro, MonaghanViscosity, PairTerms,
-                        StressForce, TimeStepCriteria, VelocityGradient, CombinedTerms, rate_floor)
+from jaxsph.sph.equations import (SWITCH_FIELD, ArtificialStress, CorrectionMoments, Hydro, MonaghanViscosity,
+                                  PairTerms, StressForce, TimeStepCriteria, VelocityGradient, CombinedTerms,
+                                  rate_floor)
 from jaxsph.solids.fracture import GradyKipp
 from jaxsph.materials.library import STRENGTH_KEYS
 from jaxsph.sph.neighbors import NeighborList

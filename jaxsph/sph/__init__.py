@@ -5,10 +5,12 @@ pair loop (:mod:`~jaxsph.sph.pairs`), the equation terms that each add their der
 ``Stepper`` in ``integrate``, selected by name in ``make_stepper``."""
 
 from jaxsph.sph.neighbors import CellListSpec, NeighborList, allocate
-from jaxsph.sph.equations import Hydro, Term, MonaghanViscosity, ArtificialConductivity, ArtificialStress, BalsaraSwitch, TimeStepCriteria
+from jaxsph.sph.equations import (ArtificialConductivity, ArtificialStress, BalsaraSwitch, Hydro, MonaghanViscosity,
+                                  Term, TimeStepCriteria)
 from jaxsph.sph.integrate import Stepper, Euler, PredictorCorrector, Leapfrog, Diffrax, make_stepper
+from jaxsph.sph.model import Model
 from jaxsph.sph.simulate import integrate_steps, SimulationError
 
 __all__ = ["CellListSpec", "NeighborList", "allocate", "Hydro", "Term", "MonaghanViscosity", "ArtificialConductivity",
            "ArtificialStress", "BalsaraSwitch", "TimeStepCriteria", "Stepper", "Euler", "PredictorCorrector",
-           "Leapfrog", "Diffrax", "make_stepper", "integrate_steps", "SimulationError"]
+           "Leapfrog", "Diffrax", "make_stepper", "integrate_steps", "SimulationError", "Model"]

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 
 from jaxsph.logs import Progress
 from jaxsph.sph import neighbors
+from jaxsph.sph.integrate import Stepper
+from jaxsph.sph.model import Model
 from jaxsph.sph.neighbors import CellListSpec, NeighborList
 from jaxsph.state import ParticleState
 
@@ -63,8 +65,8 @@ def _select(pred, a, b):
 
 
 @eqx.filter_jit
-def advance(model, stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, carry, t, t_end,
-            max_steps: int, step0, dt_min: float = 0.0):
+def advance(model: Model, stepper: Stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, carry, t,
+            t_end, max_steps: int, step0, dt_min: float = 0.0):
     """Step from ``t`` towards ``t_end`` (at most ``max_steps`` steps)."""
     t_end = jnp.asarray(t_end, t.dtype)
 
@@ -109,7 +111,7 @@ def advance(model, stepper, spec: CellListSpec, state: ParticleState, nlist: Nei
     return state, nlist, carry, st
 
 
-def simulate(model, stepper, state: ParticleState, t_end: float, *, t0: float = 0.0,
+def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float, *, t0: float = 0.0,
              output_times: Iterable[float] = (), on_output: Callable | None = None, skin: float = 0.2,
              steps_per_report: int = 200, progress: bool | Progress = True, max_reallocs: int = 20,
              dt_min: float = 0.0, spec: CellListSpec | None = None):
@@ -182,8 +184,8 @@ def _crossing(state, length=None):
     return jnp.min(jnp.where(moving, (state.h if length is None else length) / speed, jnp.inf))
 
 
-def integrate_steps(model, stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList, n_steps: int,
-                    checkpoint: bool = True, chunk: int | None = None, dt_limit=math.inf, t_end=None,
+def integrate_steps(model: Model, stepper: Stepper, spec: CellListSpec, state: ParticleState, nlist: NeighborList,
+                    n_steps: int, checkpoint: bool = True, chunk: int | None = None, dt_limit=math.inf, t_end=None,
                     list_limit: float | None = None):
     """``n_steps`` steps in a ``lax.scan`` (differentiable).  Returns (state, t, bad).
 
