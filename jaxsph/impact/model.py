@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 from jaxsph import gravity as _gravity
+from jaxsph import io
 from jaxsph.impact import config as _config
 from jaxsph.impact.scenario import Body, Impact
 from jaxsph.kernels import CubicSpline
@@ -139,8 +140,6 @@ def post_inputs(cfg: dict) -> dict:
 
 def run_inputs(out_dir: str) -> dict:
     """:func:`post_inputs` of the run in ``out_dir`` (from the config its last snapshot carries)."""
-    from jaxsph import io
-
     snaps = io.snapshots(out_dir)
     if not snaps:
         raise FileNotFoundError(f"{out_dir!r}: no snapshots (NAME.NNNN.h5) to analyse")
@@ -149,8 +148,6 @@ def run_inputs(out_dir: str) -> dict:
 
 def snapshot_inputs(path: str) -> dict:
     """:func:`post_inputs` of the config that the snapshot at ``path`` carries (its ``config`` attribute)."""
-    from jaxsph import io
-
     attrs = io.read_arrays(path)[1]
     if not attrs.get("config"):
         raise ValueError(f"{path}: the snapshot has no config attribute; pass materials and eta explicitly")

@@ -272,8 +272,8 @@ def run(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progress: b
 
 def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, resume, progress) -> dict:
     """The run from ``start`` to its end, one compiled segment per output time."""
-    state, body, t0, step0, index, spec, history, info = (
-        start.state, start.body, start.t0, start.step0, start.index, start.spec, start.history, start.info)
+    # the fields as they are (dataclasses.astuple would deep-copy the state and the history)
+    state, body, t0, step0, index, spec, history, info = (getattr(start, f.name) for f in dataclasses.fields(start))
     model = model_of(cfg, p.materials, info["h0_max"])
     stepper = make_stepper(cfg["run"]["integrator"])
     prog = Progress(t0, p.t_end, enabled=progress, expected_end=expected_end(p))
