@@ -108,7 +108,7 @@ def main(argv=None):
     for k in args.steps:
         row = {"steps": k}
         for label, chunk in (("per_step", k), ("two_level", max(1, round(math.sqrt(k))))):
-            e = dataclasses.replace(exp, n_steps=k, chunk=chunk)
+            e = exp.with_steps(k, chunk)
             row[f"{label}_MiB"] = _temp_mb(jax.jit(jax.value_and_grad(loss)), start, e)
         rows.append(row)
         print(f"  steps {k:5d}: loss+grad temporaries, checkpoint per step {row['per_step_MiB']:.1f} MiB, "

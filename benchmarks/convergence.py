@@ -13,6 +13,7 @@ beside the Leinhardt & Stewart 2012 value) to ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import csv
 import json
 import os
@@ -48,7 +49,8 @@ def main(argv=None):
             text = config.preset_text(args.preset, n)
             cfg = config.loads(text)
             if args.end_time:
-                cfg["reaccumulation"]["end_time"] = args.end_time
+                cfg = dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation,
+                                                                                  end_time=args.end_time))
             pipeline.impact(cfg, text, d, progress=False)
             dirs.append(d)
     rows = []

@@ -27,6 +27,7 @@ outcome.json).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -77,7 +78,7 @@ def fragmentation(preset, n, sph_end, times, out_dir, sph_dir=None):
         text = config.to_text(raw)
         cfg = config.loads(text)
         d = os.path.join(out_dir, "sph")
-    name = cfg["run"]["name"]
+    name = cfg.run.name
     wall = None
     if sph_dir:
         pass
@@ -110,7 +111,6 @@ def fragmentation(preset, n, sph_end, times, out_dir, sph_dir=None):
 
 def nbody(cfg, text, snap, variant, nbody_end, run_dir, info, spacing):
     """One handoff + N-body run; returns the row."""
-    import copy
 
     import jax
 
@@ -120,33 +120,31 @@ def nbody(cfg, text, snap, variant, nbody_end, run_dir, info, spacing):
     from jaxsph.impact import model as impact_model
     from jaxsph.nbody import reaccumulation as ra
 
-    cfg = copy.deepcopy(cfg)
-    rc = cfg["reaccumulation"]
-    rc.update(VARIANTS[variant])
-    rc["end_time"] = float(nbody_end)
-    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
+    rc = dataclasses.replace(cfg.reaccumulation, **VARIANTS[variant], end_time=float(nbody_end))
+    cfg = dataclasses.replace(cfg, reaccumulation=rc)
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
     inputs = impact_model.snapshot_inputs(snap)
-    s, hinfo = handoff.from_snapshot(snap, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"],
-                                     intact_damage=rc["intact_damage"],
-                                     remove_vapour=rc["remove_vapour"],
-                                     vapour_energy=None if rc["vapour_energy"] == _config.AUTO else rc["vapour_energy"])
+    s, hinfo = handoff.from_snapshot(snap, inputs["materials"], eta=inputs["eta"], keep_intact=rc.keep_intact,
+                                     intact_damage=rc.intact_damage,
+                                     remove_vapour=rc.remove_vapour,
+                                     vapour_energy=None if rc.vapour_energy == _config.AUTO else rc.vapour_energy)
     t0 = float(hinfo["time_s"])
     os.makedirs(run_dir, exist_ok=True)
     p = impact_model.plan(cfg, text)
     R = pipeline._target_radius(p)
     wall = time.perf_counter()
-    res, ninfo = pipeline.reaccumulate(cfg, text, s, t0, run_dir, cfg["run"]["name"], target_radius=R,
+    res, ninfo = pipeline.reaccumulate(cfg, text, s, t0, run_dir, cfg.run.name, target_radius=R,
                                        progress=False)
     wall = time.perf_counter() - wall
     bodies = ra.final_bodies(res)
-    out = pipeline.outcome(bodies, p.energetics, run_dir, t=t0 + res.t, plots=False, impact=cfg["impact"],
+    out = pipeline.outcome(bodies, p.energetics, run_dir, t=t0 + res.t, plots=False, impact=cfg.impact,
                            target_diameter=2 * R, extra={"handoff": hinfo, "nbody_wall_s": ninfo["wall_s"]})
     D = 2 * np.asarray(bodies["r"], np.float64)
     d_h = SPHERE_PER_SPACING * spacing
     with open(os.path.join(run_dir, "run.log"), encoding="utf-8") as f:
         warnings_ = [ln.strip() for ln in f if "WARNING" in ln]
     row = {"particles": int(info["particles"]), "handoff_time_s": t0, "variant": variant,
-           "collisions": rc["collisions"], "set_aside": rc["aside_distance"] == _config.AUTO,
+           "collisions": rc.collisions, "set_aside": rc.aside_distance == _config.AUTO,
            "aside_distance_m": ninfo["aside_distance_m"], "spheres_at_handoff": int(s.n),
            "vapour_mass_kg": float(hinfo.get("vapour_mass_kg", 0.0)),
            "M_LR_over_M_tot": out["M_LR_over_M_tot"], "M_LF_over_M_tot": out["M_LF_over_M_tot"],

@@ -3,7 +3,8 @@
 The packages follow the phases of an impact (README, "Architecture"); each uses only those below it:
 
     materials   equations of state, material records and the library (SI units, sources)
-    sph         neighbour search, the pair loop, equation terms, time steppers, the run loop
+    sph         neighbour search, the pair loop, equation terms, time steppers, the one step loop
+                with its two policies (adaptive; fixed-capacity for gradients), the run driver
     solids      tensor algebra, yield models, fracture (Weibull flaws, Grady-Kipp), the solid model
     gravity     self-gravity (direct sum, particle mesh) and the Barnes-Hut tree
     post        fragments, bound mass, SFDs, energetics and scaling laws, run analysis
@@ -14,8 +15,9 @@ The packages follow the phases of an impact (README, "Architecture"); each uses 
                 ensembles, Q*_D
 
 The top-level modules are the ground floor: ``state`` (the particle pytree), ``space``, ``kernels``,
-``lattice``, ``io`` (HDF5 snapshots, atomic writers), ``schema`` (config building blocks), ``plotting``,
-``constants``; ``cli`` is the command line.  The names below are the ones most users need.
+``lattice``, ``io`` (HDF5 snapshots, atomic writers), ``schema`` (config building blocks and typed
+records), ``capacity`` (grow a fixed capacity and run again), ``logs``, ``plotting``, ``constants``;
+``cli`` is the command line.  The names below are the ones most users need.
 """
 
 __version__ = "0.1.0"
@@ -25,7 +27,7 @@ from jaxsph.fit.calibrate import calibrate
 from jaxsph.fit.ensemble import sweep as ensemble
 from jaxsph.fit.experiment import Experiment, make_experiment
 from jaxsph.fit.qstar import find_qstar
-from jaxsph.impact.config import load as load_config, preset
+from jaxsph.impact.config import Config, load as load_config, preset
 from jaxsph.impact.model import plan
 from jaxsph.impact.pipeline import impact as run_impact, reaccumulate_file
 from jaxsph.impact.runner import run
@@ -37,11 +39,12 @@ from jaxsph.post import analyze_run, analyze_snapshot, friends_of_friends
 from jaxsph.schema import ConfigError
 from jaxsph.solids import Solid
 from jaxsph.sph.integrate import make_stepper
+from jaxsph.sph.engine import Adaptive, FixedSteps
 from jaxsph.sph.simulate import simulate
 from jaxsph.state import ParticleState, make_state
 
-__all__ = ["__version__", "G_SI", "ConfigError", "CubicSpline", "Experiment", "MaterialSet", "NBody",
-           "ParticleState", "Solid", "Spheres", "analyze_run", "analyze_snapshot", "calibrate", "ensemble",
-           "find_qstar", "friends_of_friends", "load_config", "make_experiment", "make_state", "make_stepper",
-           "material", "plan", "preset", "read_snapshot", "reaccumulate_file", "run", "run_impact", "simulate",
-           "write_snapshot"]
+__all__ = ["__version__", "G_SI", "Adaptive", "Config", "ConfigError", "CubicSpline", "Experiment", "FixedSteps",
+           "MaterialSet", "NBody", "ParticleState", "Solid", "Spheres", "analyze_run", "analyze_snapshot",
+           "calibrate", "ensemble", "find_qstar", "friends_of_friends", "load_config", "make_experiment",
+           "make_state", "make_stepper", "material", "plan", "preset", "read_snapshot", "reaccumulate_file", "run",
+           "run_impact", "simulate", "write_snapshot"]

@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import json
 import sys
@@ -142,7 +143,8 @@ def _impact(args) -> int:
     if args.end_time is not None:
         if not args.end_time > 0:
             raise config.ConfigError(f"--nbody-end-time = {args.end_time!r}: must be > 0 (s)")
-        cfg["reaccumulation"]["end_time"] = float(args.end_time)
+        cfg = dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation,
+                                                                          end_time=float(args.end_time)))
     out = pipeline.impact(cfg, text, args.out, progress=not args.quiet)
     keep = ("M_LR_over_M_tot", "M_LF_over_M_tot", "bodies", "Q_over_QstarD", "M_LR_ls2012", "handoff_time_s",
             "sph_wall_s", "nbody_wall_s", "total_wall_s")

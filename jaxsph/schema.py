@@ -1,7 +1,8 @@
-"""The config schema's building blocks: a key's description (:class:`Key`), the value checkers, and the
-table check that names the bad key and value.  Every config of the project (runs: ``jaxsph.impact.config``;
-calibrations: ``jaxsph.fit.calibrate``) is a dict of Keys checked by :func:`check_table`; the same Keys
-write the commented presets."""
+"""The config schema's building blocks: a key's description (:class:`Key`), the value checkers, the
+table check that names the bad key and value, and the typed record a checked table becomes.  Every config
+of the project (runs: ``jaxsph.impact.config``; calibrations: ``jaxsph.fit.calibrate``) is a dict of Keys
+checked by :func:`check_table`; the same Keys write the commented presets and generate the frozen
+dataclass (:func:`record`) that code reads, ``cfg.run.end_time`` rather than ``cfg["run"]["end_time"]``."""
 
 from __future__ import annotations
 
@@ -91,3 +92,30 @@ def check_table(table: dict, schema: dict, where: str, required=()) -> dict:
             raise ConfigError(f"{where}.{k} = {v!r}: {msg}{unit}")
         out[k] = v
     return out
+
+
+def record(name: str, schema: dict, doc: str, *, tables: dict | None = None, module: str | None = None) -> type:
+    """A frozen dataclass with one field per key of ``schema`` (name -> Key) and per nested record in
+    ``tables`` (field name -> record type), in that order; its docstring lists every key with its unit.
+
+    Build instances with :func:`freeze` from a table :func:`check_table` returned."""
+    tables = tables or {}
+    lines = [doc, "", "Fields (SI units):", ""]
+    lines += [f"    {k} [{spec.unit}]: {spec.doc}" if spec.unit else f"    {k}: {spec.doc}"
+              for k, spec in schema.items()]
+    lines += [f"    {k}: :class:`{t.__name__}`" for k, t in tables.items()]
+    cls = dataclasses.make_dataclass(name, [(k, Any) for k in schema] + list(tables.items()), frozen=True)
+    cls.__doc__ = "\n".join(lines)
+    if module:
+        cls.__module__ = module
+    return cls
+
+
+def _frozen(v):
+    return tuple(_frozen(a) for a in v) if isinstance(v, list) else v
+
+
+def freeze(cls: type, table: dict, **tables):
+    """An instance of the :func:`record` ``cls`` from a checked ``table`` (lists become tuples) and its
+    nested records."""
+    return cls(**{k: _frozen(v) for k, v in table.items()}, **tables)

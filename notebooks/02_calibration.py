@@ -262,7 +262,7 @@ kind = "twin"
 truth = { weibull_m = 9.0 }
 '''
 ccfg = calibrate.loads(TOML)
-tf = calibrate.make_transform(ccfg["parameters"])
+tf = calibrate.make_transform(ccfg.parameters)
 
 ref_path = pathlib.Path("runs") / "twin-reference.csv"
 ref_path.parent.mkdir(exist_ok=True)
@@ -270,7 +270,7 @@ calibrate.write_reference(str(ref_path), obs, ref)
 print("\n".join(ref_path.read_text().splitlines()[:6]), "\n...")
 obs_file, ref_file = calibrate.read_reference(str(ref_path))
 
-fit_loss = calibrate.make_loss(exp, obs_file, ref_file, ccfg["objective"], tf)
+fit_loss = calibrate.make_loss(exp, obs_file, ref_file, ccfg.objective, tf)
 value_and_grad = eqx.filter_jit(jax.value_and_grad(fit_loss, has_aux=True))
 
 M0 = 8.0

@@ -154,7 +154,7 @@ def test_twin_experiment_recovers_weibull_m_and_shear_modulus(tmp_path):
     path = os.path.join(os.path.dirname(__file__), "..", "calibration", "twin-weibull.toml")
     cfg, t = calibrate.load(path)
     res = calibrate.calibrate(cfg, t, str(tmp_path / "twin"), progress=False)
-    truth = cfg["reference"]["truth"]
+    truth = cfg.reference.truth
     for k, v in truth.items():
         assert res["params"][k] == pytest.approx(v, rel=TWIN_TOLERANCE), (k, res["params"])
     with open(tmp_path / "twin" / "result.json") as f:

@@ -11,9 +11,18 @@ from jaxsph.sph import neighbors
 from jaxsph.sph.equations import TimeStepCriteria
 from jaxsph.sph.integrate import make_stepper, PredictorCorrector
 from jaxsph.materials.library import MaterialSet, elastic_solid, library
-from jaxsph.sph.simulate import integrate_steps, simulate
+from jaxsph.sph.engine import OK, FixedSteps
+from jaxsph.sph.simulate import simulate
 from jaxsph.solids.solid import Solid
 from jaxsph.verify import bar
+
+
+def fixed_steps(model, spec, state, nlist, n_steps):
+    """``n_steps`` predictor-corrector steps of the engine's differentiable policy: (state, t, bad)."""
+    pc = PredictorCorrector()
+    s, _, _, st = FixedSteps(n_steps=n_steps).advance(model, pc, spec, state, nlist, pc.init(model, state, nlist),
+                                                       0.0, jnp.inf, 0)
+    return s, st.t, st.code != OK
 
 
 # -- the flaw generator ----------------------------------------------------------------------
@@ -140,7 +149,7 @@ def test_gradients_wrt_weibull_k_m_shear_modulus_and_yield_agree_with_finite_dif
         mat = elastic_solid(BAR_K, mu, 1.0, yield_stress=Y, weibull_k=jnp.exp(log_k), weibull_m=m)
         model = Solid(MaterialSet((mat,)), fracture=fracture.GradyKipp(width=0.1), smoothing="fixed",
                       timestep=TimeStepCriteria(courant=1e6, acceleration=None, damage=None, dt_max=0.05))
-        s, t, bad = integrate_steps(model, PredictorCorrector(), spec, st, nl, 40)
+        s, t, bad = fixed_steps(model, spec, st, nl, 40)
         return jnp.sum(s.damage) + 1e4 * jnp.sum(s.S**2), bad
 
     p0 = jnp.asarray([np.log(1e18 / n), 6.0, BAR_MU, 1.2e-3])

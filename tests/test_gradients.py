@@ -21,11 +21,19 @@ from jaxsph.materials.eos import IdealGas
 from jaxsph.sph.equations import Hydro, TimeStepCriteria
 from jaxsph.sph.integrate import PredictorCorrector
 from jaxsph.materials.library import Material, MaterialSet
-from jaxsph.sph.simulate import integrate_steps
+from jaxsph.sph.engine import OK, FixedSteps
 from jaxsph.space import periodic_box
 from jaxsph.state import make_state
 
 N_STEPS = 50
+
+
+def fixed_steps(model, spec, state, nlist, n_steps):
+    """``n_steps`` predictor-corrector steps of the engine's differentiable policy: (state, t, bad)."""
+    pc = PredictorCorrector()
+    s, _, _, st = FixedSteps(n_steps=n_steps).advance(model, pc, spec, state, nlist, pc.init(model, state, nlist),
+                                                       0.0, jnp.inf, 0)
+    return s, st.t, st.code != OK
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +53,7 @@ def setup():
         model = Hydro(MaterialSet((Material("gas", IdealGas(gamma=gamma), 1.0),)), space=space,
                       timestep=TimeStepCriteria(dt_max=1e-3))
         s0 = dataclasses.replace(st, v=v0)
-        s, t, bad = integrate_steps(model, PredictorCorrector(), spec, s0, nl, N_STEPS)
+        s, t, bad = fixed_steps(model, spec, s0, nl, N_STEPS)
         return 0.5 * jnp.sum(s.m * jnp.sum(s.v**2, axis=1)), bad
 
     return st, kinetic_energy

@@ -122,7 +122,7 @@ def test_config_hydrostatic_needs_gravity_and_a_sphere():
     import tomllib
 
     cfg = config.validate(tomllib.loads(_cfg("radius = 1e5\nhydrostatic = true")))
-    assert cfg["bodies"][0]["hydrostatic"] is True
+    assert cfg.bodies[0].hydrostatic is True
     with pytest.raises(config.ConfigError, match=r"bodies\[0\].hydrostatic = true needs self-gravity"):
         config.validate(tomllib.loads(_cfg("radius = 1e5\nhydrostatic = true", gravity="off")))
     with pytest.raises(config.ConfigError, match=r"bodies\[0\].hydrostatic = true: the overburden profile"):

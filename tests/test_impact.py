@@ -91,8 +91,8 @@ def test_cli_preset_prints_config(capsys):
     assert cli.main(["preset", "seed-1km", "--particles", "5000"]) == 0
     text = capsys.readouterr().out
     cfg = config.loads(text)
-    assert cfg["bodies"][0]["particles"] == 5000
-    assert cfg["impact"]["angle"] == 45.0
+    assert cfg.bodies[0].particles == 5000
+    assert cfg.impact.angle == 45.0
 
 
 # -- the run driver ----------------------------------------------------------------------------------

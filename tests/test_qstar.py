@@ -35,7 +35,7 @@ def test_bisection_finds_the_half_mass_point(tmp_path, monkeypatch):
 
     def fake_measure(run_dir, kind):
         cfg = seen[-1]
-        r_p = cfg["bodies"][1]["radius"]
+        r_p = cfg.bodies[1].radius
         rho = 2700.0
         Q = energetics.specific_energy(rho * r_p**3, rho * 10.0**3, 5000.0)
         q = Q / energetics.qstar_law("basalt", 5000.0)(10.0, rho)
@@ -78,7 +78,7 @@ def test_a_sweep_goes_on_past_a_radius_whose_bracket_misses(tmp_path, monkeypatc
     import json
 
     seen = []
-    monkeypatch.setattr(qstar.runner, "run", lambda cfg, text, out, progress: seen.append(cfg["bodies"][0]["radius"]))
+    monkeypatch.setattr(qstar.runner, "run", lambda cfg, text, out, progress: seen.append(cfg.bodies[0].radius))
     # R = 1 m never drops below half; at R = 10 m M_LR/M_tot = 1 / (1 + q)
     monkeypatch.setattr(qstar, "measure", lambda run_dir, kind: 0.9 if seen[-1] == 1.0 else 1.0 / (1.0 + qs[-1]))
     qs = []

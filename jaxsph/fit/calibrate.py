@@ -54,11 +54,12 @@ import numpy as np
 import optax
 
 from jaxsph import __version__
+from jaxsph.capacity import grow_until_fits
 from jaxsph.impact import config as _config
 from jaxsph.fit import estimators, law_reference
 from jaxsph.io import atomic_write, write_csv
 from jaxsph.logs import log_to, logger
-from jaxsph.schema import NUM, ConfigError, Key, check_table, choice, int_at_least, is_number, positive
+from jaxsph.schema import NUM, ConfigError, Key, check_table, choice, freeze, int_at_least, is_number, positive, record
 from jaxsph.fit.experiment import PARAMETERS, Experiment, check_names, make_experiment
 from jaxsph.fit.objectives import TERMS, Observation, default_observation, loss_terms
 
@@ -117,19 +118,29 @@ REFERENCE_COLUMNS = ("observable", "lower", "upper", "unit", "value")
 REFERENCE_UNITS = {"largest_remnant": "1", "largest_intact": "1", "sfd": "m", "speeds": "m/s", "damage": "1"}
 
 
+Parameter = record("Parameter", PARAMETER, "One [calibration.parameters.NAME] table.", module=__name__)
+Reference = record("Reference", REFERENCE, "[calibration.reference]: what the fit is measured against.",
+                   module=__name__)
+Calibration = record("Calibration", CALIBRATION, "A validated calibration config (:func:`loads`). Beside the "
+                     "[calibration] keys: ``base_dir`` (the directory relative paths start from), ``parameters`` "
+                     "(name -> :class:`Parameter`), ``objective`` (term -> weight) and ``reference``.",
+                     tables={"base_dir": str, "parameters": dict, "objective": dict, "reference": Reference},
+                     module=__name__)
+
+
 class CalibrationError(RuntimeError):
     """The fit cannot go on (non-finite loss or gradient, bad reference)."""
 
 
 # -- config ---------------------------------------------------------------------------------------
 
-def load(path: str) -> tuple[dict, str]:
+def load(path: str) -> tuple[Calibration, str]:
     with open(path, encoding="utf-8") as f:
         text = f.read()
     return loads(text, os.path.dirname(os.path.abspath(path))), text
 
 
-def loads(text: str, base_dir: str = ".") -> dict:
+def loads(text: str, base_dir: str = ".") -> Calibration:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -141,7 +152,6 @@ def loads(text: str, base_dir: str = ".") -> dict:
     obj_raw = raw.pop("objective", {})
     ref_raw = raw.pop("reference", {})
     cfg = check_table(raw, CALIBRATION, "calibration")
-    cfg["base_dir"] = base_dir
     if not isinstance(params_raw, dict) or not params_raw:
         raise ConfigError("calibration.parameters: give at least one [calibration.parameters.NAME] table; "
                           f"names: {sorted(PARAMETERS)}")
@@ -209,32 +219,33 @@ def loads(text: str, base_dir: str = ".") -> dict:
                                   f"{' > 0' if PARAMETERS[name][3] else ''} ({PARAMETERS[name][2] or '-'})")
     elif not ref["file"]:
         raise ConfigError("calibration.reference.file: kind = \"file\" needs the path of a reference.csv")
-    cfg["reference"] = ref
-    return cfg
+    return freeze(Calibration, {k: cfg[k] for k in CALIBRATION}, base_dir=base_dir,
+                  parameters={n: freeze(Parameter, p) for n, p in cfg["parameters"].items()},
+                  objective=cfg["objective"], reference=freeze(Reference, ref))
 
 
-def run_config(cfg: dict) -> dict:
+def run_config(cfg: Calibration) -> _config.Config:
     """The validated run config of the impact behind a calibration."""
     return _config.validate(raw_run_config(cfg))
 
 
-def raw_run_config(cfg: dict) -> dict:
+def raw_run_config(cfg: Calibration) -> dict:
     """The run config (as read, with the particle override) of the impact behind a calibration."""
-    run = cfg["run"]
+    run = cfg.run
     if run in _config.PRESETS:
         raw = _config.preset(run)
     else:
-        path = run if os.path.isabs(run) else os.path.join(cfg["base_dir"], run)
+        path = run if os.path.isabs(run) else os.path.join(cfg.base_dir, run)
         if not os.path.exists(path):
             raise ConfigError(f"calibration.run = {run!r}: neither a preset ({sorted(_config.PRESETS)}) nor a file")
         with open(path, "rb") as f:
             raw = tomllib.load(f)
-    if cfg["particles"]:
+    if cfg.particles:
         target = raw.get("impact", {}).get("target", "target")
         bodies = [b for b in raw.get("bodies", []) if b.get("name") == target] or raw.get("bodies", [])[:1]
         if not bodies:
             raise ConfigError(f"calibration.run = {run!r}: the run config has no bodies")
-        bodies[0]["particles"] = int(cfg["particles"])
+        bodies[0]["particles"] = int(cfg.particles)
         bodies[0].pop("spacing", None)
     return raw
 
@@ -334,13 +345,13 @@ class Transform(eqx.Module):
 
 def make_transform(params: dict, dtype=jnp.float64) -> Transform:
     names = tuple(params)
-    log = tuple(bool(params[n]["log"]) for n in names)
+    log = tuple(bool(params[n].log) for n in names)
 
     def bound(n, key, default):
-        v = params[n][key]
+        v = getattr(params[n], key)
         if v is None:
             return default
-        return math.log(v) if params[n]["log"] else float(v)
+        return math.log(v) if params[n].log else float(v)
 
     lower = jnp.asarray([bound(n, "lower", -jnp.inf) for n in names], dtype)
     upper = jnp.asarray([bound(n, "upper", jnp.inf) for n in names], dtype)
@@ -381,12 +392,12 @@ def _load_checkpoint(path, theta_template, opt_state_template):
 
 
 def _optimizer(cfg):
-    if cfg["optimizer"] == "adam":
-        return optax.adam(optax.exponential_decay(cfg["learning_rate"], 1, cfg["learning_rate_decay"]))
+    if cfg.optimizer == "adam":
+        return optax.adam(optax.exponential_decay(cfg.learning_rate, 1, cfg.learning_rate_decay))
     return optax.lbfgs()
 
 
-def _open(cfg: dict, text: str | None, out_dir: str, resume: bool) -> tuple[dict, str]:
+def _open(cfg: Calibration | None, text: str | None, out_dir: str, resume: bool) -> tuple[Calibration, str]:
     """Setup: check the output directory (a fresh one, or a calibration to resume, whose stored config is the
     one used) and record the config; returns (cfg, text)."""
     if resume:
@@ -406,7 +417,7 @@ def _open(cfg: dict, text: str | None, out_dir: str, resume: bool) -> tuple[dict
     with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
         f.write(text)
     with open(os.path.join(out_dir, "calibration.json"), "w", encoding="utf-8") as f:
-        json.dump({"version": __version__, "base_dir": os.path.abspath(cfg["base_dir"])}, f)
+        json.dump({"version": __version__, "base_dir": os.path.abspath(cfg.base_dir)}, f)
     return cfg, text
 
 
@@ -416,7 +427,7 @@ class _Problem:
     experiment(s) it runs (one, or one per ensemble member of a law reference).  ``check`` lists the
     parameter points every experiment is sized for; :meth:`rebuild` re-sizes after adding to it."""
 
-    cfg: dict
+    cfg: Calibration
     raw_run: dict
     tf: Transform
     obs: Observation
@@ -429,58 +440,58 @@ class _Problem:
 
     @property
     def law(self) -> bool:
-        return self.cfg["reference"]["kind"] == "law"
+        return self.cfg.reference.kind == "law"
 
     def experiment(self, run_cfg):
         c = self.cfg
-        return make_experiment(run_cfg, end_time=c["end_time"], width=c["width"], margin=c["step_margin"],
+        return make_experiment(run_cfg, end_time=c.end_time, width=c.width, margin=c.step_margin,
                                check=self.check, log=logger.info)
 
     def rebuild(self, exp: Experiment | None = None) -> None:
         if self.law:
-            self.mem = law_reference.members(self.raw_run, self.cfg["reference"]["q_ratios"],
-                                             self.cfg["reference"]["law"], self.experiment)
-            self.loss = law_reference.make_loss(self.mem, self.obs, self.cfg["reference"]["observable"], self.tf)
+            self.mem = law_reference.members(self.raw_run, self.cfg.reference.q_ratios,
+                                             self.cfg.reference.law, self.experiment)
+            self.loss = law_reference.make_loss(self.mem, self.obs, self.cfg.reference.observable, self.tf)
         else:
             self.exp = self.experiment(_config.validate(self.raw_run)) if exp is None else exp
-            self.loss = make_loss(self.exp, self.obs, self.ref, self.cfg["objective"], self.tf)
+            self.loss = make_loss(self.exp, self.obs, self.ref, self.cfg.objective, self.tf)
 
 
-def _problem(cfg: dict, out_dir: str, resume: bool) -> _Problem:
+def _problem(cfg: Calibration, out_dir: str, resume: bool) -> _Problem:
     """The fit's reference -- a twin run at the truth values, a reference.csv, or a published law over an
     ensemble of impacts -- written to the output directory, and the loss against it."""
     raw_run = raw_run_config(cfg)
-    ref_cfg = cfg["reference"]
-    check = [{n: p["start"] for n, p in cfg["parameters"].items()}]
-    if ref_cfg["kind"] == "twin":
-        check.append(dict(ref_cfg["truth"]))
-    tf = make_transform(cfg["parameters"])
+    ref_cfg = cfg.reference
+    check = [{n: p.start for n, p in cfg.parameters.items()}]
+    if ref_cfg.kind == "twin":
+        check.append(dict(ref_cfg.truth))
+    tf = make_transform(cfg.parameters)
     ref_path = os.path.join(out_dir, "reference.csv")
-    if ref_cfg["kind"] == "law":
+    if ref_cfg.kind == "law":
         qs, source = law_reference.qstar(raw_run)
         prob = _Problem(cfg, raw_run, tf, default_observation(float(_law_target_radius(raw_run))), None, check,
                         qstar_source=source)
         prob.rebuild()
-        logger.info(f"law reference: {law_reference.LAW_NAMES[ref_cfg['law']]} at Q*_D = {qs:.4g} J/kg ({source}); "
+        logger.info(f"law reference: {law_reference.LAW_NAMES[ref_cfg.law]} at Q*_D = {qs:.4g} J/kg ({source}); "
                     + "; ".join(f"Q/Q*_D = {m.q:.3f} (r_p = {m.projectile_radius:.4g} m): M_LR/M_tot = {m.target:.3f}"
                                 for m in prob.mem))
         if not resume:
-            _write_law_reference(os.path.join(out_dir, "law_reference.csv"), prob.mem, ref_cfg["law"])
+            _write_law_reference(os.path.join(out_dir, "law_reference.csv"), prob.mem, ref_cfg.law)
         return prob
     prob = _Problem(cfg, raw_run, tf, None, None, check)
     exp = prob.experiment(_config.validate(raw_run))
-    if ref_cfg["kind"] == "twin" and not (resume and os.path.exists(ref_path)):
+    if ref_cfg.kind == "twin" and not (resume and os.path.exists(ref_path)):
         obs0 = default_observation(exp.target_radius)
-        truth = {k: jnp.asarray(float(v)) for k, v in ref_cfg["truth"].items()}
+        truth = {k: jnp.asarray(float(v)) for k, v in ref_cfg.truth.items()}
         s_true, diag = eqx.filter_jit(Experiment.run)(exp, truth)
         if bool(diag["bad"]) or bool(diag["shortened"]):
-            raise CalibrationError(f"the twin reference run at {ref_cfg['truth']} did not complete "
+            raise CalibrationError(f"the twin reference run at {ref_cfg.truth} did not complete "
                                    f"(neighbour overflow or step capacity); {diag}")
         write_reference(ref_path, obs0, eqx.filter_jit(Experiment.observe)(exp, s_true, obs0))
-        logger.info(f"twin reference at {ref_cfg['truth']} written to {ref_path}")
-    elif ref_cfg["kind"] == "file" and not resume:
-        src = ref_cfg["file"]
-        src = src if os.path.isabs(src) else os.path.join(cfg["base_dir"], src)
+        logger.info(f"twin reference at {ref_cfg.truth} written to {ref_path}")
+    elif ref_cfg.kind == "file" and not resume:
+        src = ref_cfg.file
+        src = src if os.path.isabs(src) else os.path.join(cfg.base_dir, src)
         read_reference(src)  # validate before copying
         with open(src, encoding="utf-8") as f, open(ref_path, "w", encoding="utf-8") as g:
             g.write(f.read())
@@ -489,11 +500,11 @@ def _problem(cfg: dict, out_dir: str, resume: bool) -> _Problem:
     return prob
 
 
-def _compile(cfg: dict, opt, prob: _Problem, key0):
+def _compile(cfg: Calibration, opt, prob: _Problem, key0):
     """The step's compiled pieces, (evaluate, update): evaluate(theta, it) -> (val, terms, pred, diag, grad)
     by reverse mode or by the smoothed-loss estimator; update is the optimiser's step."""
     tf, loss = prob.tf, prob.loss
-    n_dir = cfg["directions"] or len(tf.names)
+    n_dir = cfg.directions or len(tf.names)
 
     def scalar_loss(th):
         # the line search probes unprojected points: keep them in bounds, and make a run that
@@ -502,42 +513,42 @@ def _compile(cfg: dict, opt, prob: _Problem, key0):
         broken = diag["bad"] | diag["shortened"] | pred["overflow"]
         return jnp.where(broken, jnp.inf, val)
 
-    if cfg["optimizer"] == "adam":
+    if cfg.optimizer == "adam":
         update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th))
     else:
         # one compiled update: the zoom line search calls the loss (and its gradient) inside
         update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g, value_fn=scalar_loss))
-    if cfg["gradient"] == "autodiff":
+    if cfg.gradient == "autodiff":
         vg = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
 
         def evaluate(theta, it):
             (val, (terms, pred, diag)), grad = vg(theta)
             return val, terms, pred, diag, grad
     else:
-        vg = eqx.filter_jit(estimators.value_and_grad(lambda th: loss(tf.project(th)), cfg["sigma"], n_dir))
+        vg = eqx.filter_jit(estimators.value_and_grad(lambda th: loss(tf.project(th)), cfg.sigma, n_dir))
 
         def evaluate(theta, it):
             (val, (terms, pred, diag)), grad, (_, (_, preds, diags)) = vg(theta, jax.random.fold_in(key0, it))
             # every perturbed run must have completed too
-            diag = {k: jnp.any(v) for k, v in diags.items()}
+            diag = {k: jnp.any(diags[k]) for k in ("bad", "shortened")}
             pred = dict(pred, overflow=jnp.any(preds["overflow"]))
             return val, terms, pred, diag, grad
     return evaluate, update
 
 
-def _resize_at(cfg: dict, prob: _Problem, theta, params: dict, it: int, key0) -> None:
+def _resize_at(cfg: Calibration, prob: _Problem, theta, params: dict, it: int, key0) -> None:
     """The step or neighbour capacity was sized at other parameters: size it at ``params`` too (and at the
     smoothed estimator's perturbed points, any of which may have been the one that broke)."""
     prob.check.append({n: float(v) for n, v in params.items()})
-    if cfg["gradient"] == "smoothed":
-        n_dir = cfg["directions"] or len(prob.tf.names)
+    if cfg.gradient == "smoothed":
+        n_dir = cfg.directions or len(prob.tf.names)
         u = estimators.directions(jax.random.fold_in(key0, it), len(prob.tf.names), n_dir)
-        for th in estimators.points(theta, u, cfg["sigma"])[1:]:
+        for th in estimators.points(theta, u, cfg.sigma)[1:]:
             prob.check.append({n: float(v) for n, v in prob.tf.to_params(prob.tf.project(th)).items()})
     prob.rebuild()
 
 
-def _report(cfg: dict, prob: _Problem, rows: list, stop: str, out_dir: str) -> dict:
+def _report(cfg: Calibration, prob: _Problem, rows: list, stop: str, out_dir: str) -> dict:
     """result.json and the figures; returns the result."""
     tf = prob.tf
     best_row = min(rows, key=lambda r: r["loss"])
@@ -545,18 +556,18 @@ def _report(cfg: dict, prob: _Problem, rows: list, stop: str, out_dir: str) -> d
              for e in ([m.experiment for m in prob.mem] if prob.law else [prob.exp])]
     result = {"version": __version__, "stop": stop, "iterations": len(rows),
               "final": rows[-1], "best": best_row, "best_loss": best_row["loss"],
-              "truth": cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None,
+              "truth": cfg.reference.truth if cfg.reference.kind == "twin" else None,
               "experiment": sizes if prob.law else sizes[0],  # law: one per member
               "params": {n: best_row[n] for n in tf.names}}
     if prob.law:
         result["published"] = _published(prob.raw_run, tf.names)
-        result["law"] = _law_rows(prob.mem, cfg["reference"], rows, best_row)
+        result["law"] = _law_rows(prob.mem, cfg.reference, rows, best_row)
         result["qstar_source"] = prob.qstar_source
     with open(os.path.join(out_dir, "result.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2)
     if prob.law:
         _plots(out_dir, rows, cfg, None, prob.obs, None, tf, None, published=result["published"])
-        _law_plot(out_dir, result["law"], cfg["reference"])
+        _law_plot(out_dir, result["law"], cfg.reference)
     else:
         _plots(out_dir, rows, cfg, prob.exp, prob.obs, prob.ref, tf,
                tf.to_theta({n: jnp.asarray(v) for n, v in result["params"].items()}))
@@ -565,20 +576,20 @@ def _report(cfg: dict, prob: _Problem, rows: list, stop: str, out_dir: str) -> d
     return result
 
 
-def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
+def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
     """Run the fit of a validated calibration config into ``out_dir`` (module docstring)."""
     cfg, text = _open(cfg, text, out_dir, resume)
     with log_to(os.path.join(out_dir, "calibrate.log"), echo=progress):
         jax.config.update("jax_enable_x64", True)
-        logger.info(f"jaxsph {__version__} calibrate: {cfg['optimizer']} ({cfg['gradient']} gradients), "
-                    f"{cfg['iterations']} iterations, parameters {list(cfg['parameters'])}, impact {cfg['run']!r} "
-                    f"to t = {cfg['end_time']:g} s")
+        logger.info(f"jaxsph {__version__} calibrate: {cfg.optimizer} ({cfg.gradient} gradients), "
+                    f"{cfg.iterations} iterations, parameters {list(cfg.parameters)}, impact {cfg.run!r} "
+                    f"to t = {cfg.end_time:g} s")
         prob = _problem(cfg, out_dir, resume)
         tf = prob.tf
         opt = _optimizer(cfg)
-        key0 = jax.random.key(cfg["seed"])
+        key0 = jax.random.key(cfg.seed)
         evaluate, update = _compile(cfg, opt, prob, key0)
-        theta = tf.to_theta({n: jnp.asarray(float(p["start"])) for n, p in cfg["parameters"].items()})
+        theta = tf.to_theta({n: jnp.asarray(float(p.start)) for n, p in cfg.parameters.items()})
         opt_state = opt.init(theta)
         it0 = 0
         best = jnp.asarray(jnp.inf)
@@ -592,21 +603,27 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             rows = []
         wall0 = time.perf_counter()
         stop = "iterations"
-        for it in range(it0, cfg["iterations"]):
-            val, terms, pred, diag, grad = evaluate(theta, it)
+        def complete(result):
+            _, _, pred, diag, _ = result
+            return not (bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"]))
+
+        def resized(compiled, result):
+            # same physics: capacities only add no-op steps and padding; redo the iteration
+            logger.info(f"  iteration {it}: the run at {_fmt(params)} exceeded the experiment's capacities; "
+                        f"re-sizing it")
+            _resize_at(cfg, prob, theta, params, it, key0)
+            return _compile(cfg, opt, prob, key0)
+
+        def left_range(result, compiled, grows):
+            return CalibrationError(f"iteration {it}: the impact run at {_fmt(params)} did not complete "
+                                    f"(neighbour capacity or step capacity exceeded): the parameters left the "
+                                    f"range the experiment was sized for")
+
+        for it in range(it0, cfg.iterations):
             params = tf.to_params(theta)
-            incomplete = lambda: bool(diag["bad"]) or bool(diag["shortened"]) or bool(pred["overflow"])
-            if incomplete():
-                # same physics: capacities only add no-op steps and padding; redo the iteration
-                logger.info(f"  iteration {it}: the run at {_fmt(params)} exceeded the experiment's capacities; "
-                            f"re-sizing it")
-                _resize_at(cfg, prob, theta, params, it, key0)
-                evaluate, update = _compile(cfg, opt, prob, key0)
-                val, terms, pred, diag, grad = evaluate(theta, it)
-            if incomplete():
-                raise CalibrationError(f"iteration {it}: the impact run at {_fmt(params)} did not complete "
-                                       f"(neighbour capacity or step capacity exceeded): the parameters left the "
-                                       f"range the experiment was sized for")
+            (val, terms, pred, diag, grad), (evaluate, update), _ = grow_until_fits(
+                lambda compiled: compiled[0](theta, it), (evaluate, update), fits=complete, grow=resized, limit=1,
+                fail=left_range)
             if not (bool(jnp.isfinite(val)) and bool(jnp.all(jnp.isfinite(grad)))):
                 raise CalibrationError(f"iteration {it}: non-finite loss {float(val)!r} or gradient "
                                        f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last saved iterate (if any) "
@@ -616,7 +633,7 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                    **{f"grad_{n}": float(g) for n, g in zip(tf.names, grad)},  # d loss / d theta_n
                    "grad_norm": float(jnp.linalg.norm(grad)), "wall_s": time.perf_counter() - wall0}
             if prob.law:
-                obs_name = cfg["reference"]["observable"]
+                obs_name = cfg.reference.observable
                 row.update({f"{obs_name}_{law_reference.term_name(m)}": float(v)
                             for m, v in zip(prob.mem, pred[obs_name])})
             rows.append(row)
@@ -624,8 +641,8 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
             logger.info(f"  iter {it:4d}  loss {float(val):.4e}  {_fmt(params)}  |grad| {row['grad_norm']:.3e}  "
                         f"wall {row['wall_s']:.1f} s")
             best = jnp.minimum(best, val)
-            if float(val) < cfg["tolerance"]:
-                stop = f"loss below tolerance {cfg['tolerance']:g}"
+            if float(val) < cfg.tolerance:
+                stop = f"loss below tolerance {cfg.tolerance:g}"
                 _save_checkpoint(ckpt, it, theta, opt_state, best)
                 break
             updates, opt_state = update(grad, opt_state, theta, val)
@@ -634,7 +651,7 @@ def calibrate(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progr
                 raise CalibrationError(f"iteration {it}: the optimiser produced a non-finite step "
                                        f"{np.asarray(updates).tolist()}; the last saved iterate (if any) is in {ckpt}")
             theta = new
-            if (it + 1) % cfg["checkpoint_every"] == 0:
+            if (it + 1) % cfg.checkpoint_every == 0:
                 _save_checkpoint(ckpt, it + 1, theta, opt_state, best)
         return _report(cfg, prob, rows, stop, out_dir)
 
@@ -671,7 +688,7 @@ def _published(raw: dict, names) -> dict:
 
 
 def _law_rows(mem, ref_cfg, rows, best_row) -> list:
-    k = ref_cfg["observable"]
+    k = ref_cfg.observable
     return [{"q_nominal": m.q_nominal, "q": m.q, "projectile_radius_m": m.projectile_radius,
              "qstar_J_per_kg": m.qstar, "law": m.target,
              "start": rows[0].get(f"{k}_{law_reference.term_name(m)}"),
@@ -685,12 +702,12 @@ def _law_plot(out_dir, law_rows, ref_cfg):
     q = np.array([r["q"] for r in law_rows])
     qq = np.linspace(0.0, max(2.0, 1.2 * q.max()), 200)
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    ax.plot(qq, np.clip(np.asarray(law_reference.LAWS[ref_cfg["law"]](qq)), 0, 1), "k-",
-            label=law_reference.LAW_NAMES[ref_cfg["law"]])
+    ax.plot(qq, np.clip(np.asarray(law_reference.LAWS[ref_cfg.law](qq)), 0, 1), "k-",
+            label=law_reference.LAW_NAMES[ref_cfg.law])
     ax.plot(q, [r["start"] for r in law_rows], "rs", mfc="none", label="model, start")
     ax.plot(q, [r["best"] for r in law_rows], "bo", label="model, best fit")
     ax.set_xlabel("Q / Q*_D")
-    ax.set_ylabel(f"M_LR / M_tot ({ref_cfg['observable']})")
+    ax.set_ylabel(f"M_LR / M_tot ({ref_cfg.observable})")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7)
     save_figure(fig, os.path.join(out_dir, "fit.png"))
@@ -721,7 +738,7 @@ def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta, published=None):
     ax.set_ylabel("loss")
     ax.legend(fontsize=7)
     save_figure(fig, os.path.join(out_dir, "loss.png"))
-    truth = cfg["reference"]["truth"] if cfg["reference"]["kind"] == "twin" else None
+    truth = cfg.reference.truth if cfg.reference.kind == "twin" else None
     names = tf.names
     fig, axes = plt.subplots(len(names), 1, figsize=(5, 2.2 * len(names)), squeeze=False)
     for ax, n in zip(axes[:, 0], names):

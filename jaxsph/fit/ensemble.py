@@ -24,6 +24,7 @@ reductions batch-size-invariant; ~1e-6 without it).  The mesh uses
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -38,6 +39,7 @@ from jaxsph import __version__
 from jaxsph.io import write_csv
 from jaxsph.logs import log_to, logger
 from jaxsph.fit.experiment import Experiment, make_experiment
+from jaxsph.impact.config import Config
 from jaxsph.fit.objectives import Observation, default_observation
 
 SCALARS = ("largest_remnant", "mean_damage", "ejecta", "fragments")
@@ -117,7 +119,7 @@ def run_batch(exp: Experiment, obs: Observation, angles, speeds, *, devices: int
     return jax.tree_util.tree_map(lambda v: np.asarray(v)[:n], out)
 
 
-def sweep(cfg: dict, out_dir: str, *, angles, speeds=None, end_time: float, devices: int | None = None,
+def sweep(cfg: Config, out_dir: str, *, angles, speeds=None, end_time: float, devices: int | None = None,
           progress: bool = True, margin: float = 1.5) -> dict:
     """``jaxsph ensemble``: run the sweep, write ensemble.csv / ensemble.json / ensemble.png."""
     os.makedirs(out_dir, exist_ok=True)
@@ -127,12 +129,12 @@ def sweep(cfg: dict, out_dir: str, *, angles, speeds=None, end_time: float, devi
 
 def _sweep(cfg, out_dir, *, angles, speeds, end_time, devices, margin):
     say = logger.info
-    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
-    speeds = [cfg["impact"]["speed"]] if speeds is None else speeds
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
+    speeds = [cfg.impact.speed] if speeds is None else speeds
     A, S = members(angles, speeds)
     wall0 = time.perf_counter()
     # the experiment is sized at the steepest member (most steps are needed head on, at the top speed)
-    base = dict(cfg, impact=dict(cfg["impact"], angle=float(A.min()), speed=float(S.max())))
+    base = dataclasses.replace(cfg, impact=dataclasses.replace(cfg.impact, angle=float(A.min()), speed=float(S.max())))
     exp = make_experiment(base, end_time=end_time, margin=margin, log=say)
     obs = default_observation(exp.target_radius)
     nd = len(jax.devices()) if devices is None else devices

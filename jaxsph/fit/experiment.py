@@ -11,15 +11,18 @@ the numbers a user fits or sweeps:
 
 ``Experiment.run(params)`` maps a dict of those (any subset; the rest keep
 the config's values) to the state at ``end_time``.  It is jittable, vmappable
-over the values and reverse-differentiable: a fixed number of steps in
-``lax.scan`` with two-level checkpointing (``simulate.integrate_steps``), the
-Weibull flaw count relaxed by ``fracture.width``.
+over the values and reverse-differentiable: the engine's fixed-capacity
+policy (:class:`jaxsph.sph.engine.FixedSteps`: a ``lax.scan`` with two-level
+checkpointing), the Weibull flaw count relaxed by ``fracture.width``.  The
+model and the stepper are the ones ``jaxsph run`` builds from the same config
+(:mod:`jaxsph.impact.model`), so every physics and integrator option of a run
+reaches an experiment.
 
 Steps.  The time step is the model's own (Courant, acceleration and damage
 criteria), further capped so that no particle moves more than half of its
-neighbour-list skin per step (``simulate.integrate_steps(list_limit=...)``:
-a scan cannot reject a step and redo it with a fresh list, as ``simulate``
-does).  The number of steps therefore depends on the parameters; the scan has
+neighbour-list skin per step (``FixedSteps.list_limit``: a scan cannot reject
+a step and redo it with a fresh list, as the adaptive policy does).  The
+number of steps therefore depends on the parameters; the scan has
 a fixed *capacity* (``n_steps``, sized by ``make_experiment`` with a margin),
 later steps are no-ops once ``end_time`` is reached, and ``run`` reports
 ``shortened`` when the capacity did not suffice.  The step sizes are
@@ -44,12 +47,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from jaxsph.capacity import grow_until_fits
 from jaxsph.impact import config as _config
-from jaxsph.sph import neighbors
-from jaxsph.sph.integrate import PredictorCorrector
-from jaxsph.impact.model import model_of, plan
+from jaxsph.impact.config import Config
+from jaxsph.impact.model import model_of, plan, stepper_of
 from jaxsph.impact.scenario import build
-from jaxsph.sph.simulate import integrate_steps, simulate
+from jaxsph.sph import neighbors
+from jaxsph.sph.engine import OK, NONFINITE, FixedSteps
+from jaxsph.sph.simulate import simulate
 from jaxsph.state import ParticleState
 
 # name -> (group of Material, key there, unit, positive)
@@ -140,9 +145,7 @@ class Experiment(eqx.Module):
     geometry: Geometry
     material_index: int = eqx.field(static=True)
     defaults: dict  # config values of every parameter (float)
-    dt: float  # cap on every step [s] (inf: the model's criteria alone)
-    n_steps: int = eqx.field(static=True)  # step capacity of the scan
-    chunk: int = eqx.field(static=True)
+    policy: FixedSteps  # step capacity, checkpoint chunks, list limit
     end_time: float
     target_radius: float
     body: Int[Array, " n"]
@@ -161,16 +164,36 @@ class Experiment(eqx.Module):
         x, v = place(self.geometry, speed, angle)
         return model, dataclasses.replace(self.state, x=x, v=v)
 
+    @property
+    def n_steps(self) -> int:
+        """The step capacity of the scan."""
+        return self.policy.n_steps
+
+    @property
+    def chunk(self) -> int:
+        """Steps per checkpointed chunk."""
+        return self.policy.chunk
+
+    def with_steps(self, n_steps: int, chunk: int | None = None) -> "Experiment":
+        """The experiment with a step capacity of ``n_steps`` in chunks of ``chunk`` (default ~sqrt)."""
+        return dataclasses.replace(self, policy=dataclasses.replace(self.policy, n_steps=n_steps,
+                                                                    chunk=chunk or _chunk(n_steps)))
+
     def run(self, params: dict) -> tuple[ParticleState, dict]:
         """State at ``end_time`` and diagnostics: ``t`` (the time reached; less than
-        ``end_time`` when the step capacity ran out: ``shortened``) and ``bad`` (a
-        neighbour capacity overflowed or the list went stale: results unusable)."""
+        ``end_time`` when the step capacity ran out or the run stopped: ``shortened``),
+        ``bad`` (a neighbour capacity overflowed or the list went stale: results
+        unusable), ``nonfinite`` (a field turned non-finite; the state is the last
+        good one) and ``steps`` (accepted steps)."""
         model, s0 = self.initial_state(params)
         nl = neighbors.build(self.spec, model.space, s0.x, s0.h, s0.active)
-        s, t, bad = integrate_steps(model, self.stepper, self.spec, s0, nl, self.n_steps, chunk=self.chunk,
-                                    dt_limit=self.dt, t_end=jnp.asarray(self.end_time, s0.x.dtype),
-                                    list_limit=LIST_LIMIT)
-        return s, {"t": t, "bad": bad | nl.overflow, "shortened": t < self.end_time * (1 - 1e-9)}
+        carry = self.stepper.init(model, s0, nl)
+        dtype = s0.x.dtype
+        s, _, _, st = self.policy.advance(model, self.stepper, self.spec, s0, nl, carry, jnp.zeros((), dtype),
+                                          jnp.asarray(self.end_time, dtype), jnp.int32(0))
+        bad = nl.overflow | ((st.code != OK) & (st.code != NONFINITE))
+        return s, {"t": st.t, "bad": bad, "nonfinite": st.code == NONFINITE,
+                   "shortened": st.t < self.end_time * (1 - 1e-9), "steps": st.step}
 
 
     def observe(self, state: ParticleState, obs) -> dict:
@@ -189,10 +212,10 @@ class Experiment(eqx.Module):
         return out
 
 
-def _geometry(cfg: dict, dtype):
+def _geometry(cfg: Config, dtype):
     p = plan(cfg, "")
-    scene = build(p.bodies, p.materials, jax.random.key(cfg["run"]["seed"]), impact=p.impact,
-                  eta=cfg["physics"]["eta"], max_flaws=cfg["run"]["max_flaws"], dtype=dtype, com_frame=False)
+    scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact,
+                  eta=cfg.physics.eta, max_flaws=cfg.run.max_flaws, dtype=dtype, com_frame=False)
     names = [b.name for b in scene.bodies]
     t = scene.bodies[names.index(p.impact.target)]
     pr = scene.bodies[names.index(p.impact.projectile)]
@@ -211,7 +234,7 @@ def _geometry(cfg: dict, dtype):
     return geom, scene, p
 
 
-def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: float = 1.2,
+def make_experiment(cfg: Config, *, end_time: float, width: float = 0.1, margin: float = 1.2,
                     chunk: int | None = None, check=(), log=None) -> Experiment:
     """Freeze the impact of the validated run config ``cfg`` (see the module docstring).
 
@@ -224,13 +247,13 @@ def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: f
     ``check``: further parameter dicts (e.g. a fit's start and a twin's truth) at
     which the capacities must also suffice; they are grown until they do.
     """
-    if cfg["impact"] is None:
+    if cfg.impact is None:
         raise ValueError("an experiment needs an [impact] section")
     if not end_time > 0:
         raise ValueError(f"end_time = {end_time!r}: must be > 0 (s)")
     if not margin >= 1:
         raise ValueError(f"margin = {margin!r}: must be >= 1")
-    dtype = jnp.float64 if cfg["run"]["precision"] == "float64" else jnp.float32
+    dtype = jnp.float64 if cfg.run.precision == "float64" else jnp.float32
     geom, scene, p = _geometry(cfg, dtype)
     mats = p.materials
     names = [m.name for m in mats.materials]
@@ -240,7 +263,7 @@ def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: f
     model = model_of(cfg, mats, h0)
     if model.fracture is not None:
         model = dataclasses.replace(model, fracture=dataclasses.replace(model.fracture, width=width))
-    stepper = PredictorCorrector()
+    stepper = stepper_of(cfg)
     mat = mats.materials[index]
     defaults = {"speed": float(p.impact.speed), "angle": float(p.impact.angle)}
     for name, (group, key, _, _) in PARAMETERS.items():
@@ -252,12 +275,12 @@ def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: f
             defaults[name] = float(getattr(mat.eos, key))
     x, v = place(geom, jnp.asarray(defaults["speed"], dtype), jnp.asarray(defaults["angle"], dtype))
     state = dataclasses.replace(scene.state, x=x, v=v)
-    skin = max(cfg["run"]["skin"], SKIN_MIN)
+    skin = max(cfg.run.skin, SKIN_MIN)
     _, info = simulate(model, stepper, state, end_time, progress=False, skin=skin)
-    spec = info["spec"]
     n_steps = int(math.ceil(margin * info["steps"])) + 2
-    exp = Experiment(model=model, stepper=stepper, spec=spec, state=state, geometry=geom, material_index=index,
-                     defaults=defaults, dt=math.inf, n_steps=n_steps, chunk=chunk or _chunk(n_steps),
+    exp = Experiment(model=model, stepper=stepper, spec=info["spec"], state=state, geometry=geom,
+                     material_index=index, defaults=defaults,
+                     policy=FixedSteps(n_steps=n_steps, chunk=chunk or _chunk(n_steps), list_limit=LIST_LIMIT),
                      end_time=float(end_time), target_radius=float(target.equivalent_radius),
                      body=jnp.asarray(scene.body))
     if log:
@@ -265,39 +288,48 @@ def make_experiment(cfg: dict, *, end_time: float, width: float = 0.1, margin: f
             f"capacity {n_steps} steps in chunks of {exp.chunk}")
     run = eqx.filter_jit(Experiment.run)
     points = [{}] + [{k: jnp.asarray(float(v), dtype) for k, v in p.items()} for p in check]
-    grown = 0
-    for attempt in range(6):
+    grown = {"lists": 0}
+
+    def run_all(exp):
         results = [run(exp, p) for p in points]
+        for p, (s, d) in zip(points, results):
+            if bool(d["nonfinite"]) or not bool(jnp.all(jnp.isfinite(s.x))):
+                raise ValueError(f"experiment: the forward run at {p or 'the config values'} produced non-finite "
+                                 f"fields (t = {float(d['t']):.4g} s)")
+        return results
+
+    def complete(results):
+        return not any(bool(d["bad"]) or bool(d["shortened"]) for _, d in results)
+
+    def grow(exp, results):
         bad = [i for i, (_, d) in enumerate(results) if bool(d["bad"])]
-        short = [i for i, (_, d) in enumerate(results) if bool(d["shortened"])]
-        s, diag = results[bad[0] if bad else (short[0] if short else 0)]
-        if bool(diag["bad"]):
-            if grown == 2:
-                where = points[bad[0]] or "the config values"
-                raise ValueError(f"experiment: at {where} the neighbour list still overflows or goes stale "
-                                 f"within a step after the capacities were grown twice ({spec.range_capacity} / "
-                                 f"{spec.max_neighbors}): a particle crosses its skin in one step; raise run.skin "
-                                 f"(now {skin}) or leave that point out")
-            grown += 1
-            spec = dataclasses.replace(spec, range_capacity=int(spec.range_capacity * 1.5) + 1,
-                                       max_neighbors=int(spec.max_neighbors * 1.5) + 1)
-            exp = dataclasses.replace(exp, spec=spec)
+        if bad:
+            # a list that overflowed or went stale within a step: more room for neighbours
+            if grown["lists"] == 2:
+                spec = exp.spec
+                raise ValueError(f"experiment: at {points[bad[0]] or 'the config values'} the neighbour list still "
+                                 f"overflows or goes stale within a step after the capacities were grown twice "
+                                 f"({spec.range_capacity} / {spec.max_neighbors}): a particle crosses its skin in "
+                                 f"one step; raise run.skin (now {skin}) or leave that point out")
+            grown["lists"] += 1
+            spec = dataclasses.replace(exp.spec, range_capacity=int(exp.spec.range_capacity * 1.5) + 1,
+                                       max_neighbors=int(exp.spec.max_neighbors * 1.5) + 1)
             if log:
                 log(f"experiment: neighbour list overflowed or went stale; capacities now {spec.range_capacity} "
                     f"/ {spec.max_neighbors}")
-            continue
-        if bool(diag["shortened"]):
-            n_steps = int(math.ceil(exp.n_steps * 1.25 * exp.end_time / float(diag["t"])))
-            exp = dataclasses.replace(exp, n_steps=n_steps, chunk=chunk or _chunk(n_steps))
-            if log:
-                log(f"experiment: reached only t = {float(diag['t']):.4g} s; {n_steps} steps now")
-            continue
-        for p, (s, _) in zip(points, results):
-            if not bool(jnp.all(jnp.isfinite(s.x))):
-                raise ValueError(f"experiment: the forward run at {p or 'the config values'} produced non-finite "
-                                 f"positions")
-        return exp
-    raise ValueError(f"experiment: no usable step capacity / neighbour capacity after {attempt + 1} attempts")
+            return dataclasses.replace(exp, spec=spec)
+        # the step capacity ran out before end_time: scale it by the time still missing
+        t = next(float(d["t"]) for _, d in results if bool(d["shortened"]))
+        n_steps = int(math.ceil(exp.n_steps * 1.25 * exp.end_time / t))
+        if log:
+            log(f"experiment: reached only t = {t:.4g} s; {n_steps} steps now")
+        return exp.with_steps(n_steps, chunk)
+
+    def failed(results, exp, grows):
+        return ValueError(f"experiment: no usable step capacity / neighbour capacity after {grows + 1} attempts")
+
+    _, exp, _ = grow_until_fits(run_all, exp, fits=complete, grow=grow, limit=5, fail=failed)
+    return exp
 
 
 def _chunk(n_steps: int) -> int:

@@ -4,12 +4,13 @@ from a config (:mod:`~jaxsph.impact.model`), the production run with its directo
 (:mod:`~jaxsph.impact.runner`) and the whole chain -- fragmentation, handoff, reaccumulation, analysis
 (:mod:`~jaxsph.impact.pipeline`)."""
 
-from jaxsph.impact.config import load, loads, validate, preset, preset_text, to_text
-from jaxsph.impact.model import Plan, plan, materials_of, model_of, post_inputs, run_inputs, snapshot_inputs
+from jaxsph.impact.config import Config, load, loads, validate, preset, preset_text, to_text
+from jaxsph.impact.model import (Plan, plan, materials_of, model_of, stepper_of, post_inputs, run_inputs,
+                                 snapshot_inputs)
 from jaxsph.impact.scenario import Body, Impact, build
 from jaxsph.impact.runner import run, RunError
 from jaxsph.impact.pipeline import reaccumulate_file
 
-__all__ = ["load", "loads", "validate", "preset", "preset_text", "to_text", "Plan", "plan", "materials_of", "model_of",
-           "post_inputs", "run_inputs", "snapshot_inputs", "Body", "Impact", "build", "run", "RunError",
-           "reaccumulate_file"]
+__all__ = ["load", "loads", "validate", "preset", "preset_text", "to_text", "Config", "Plan", "plan", "materials_of",
+           "model_of", "stepper_of", "post_inputs", "run_inputs", "snapshot_inputs", "Body", "Impact", "build", "run",
+           "RunError", "reaccumulate_file"]

@@ -18,11 +18,12 @@ switches), ``[materials.NAME]`` (overrides of library materials),
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 
 from jaxsph.materials import library as _materials
-from jaxsph.schema import (AUTO, NUM, ConfigError, Key, auto_or_positive, check_table, choice, int_at_least,
-                           is_number, nonneg, positive, unit_interval, vec3)
+from jaxsph.schema import (AUTO, NUM, ConfigError, Key, auto_or_positive, check_table, choice, freeze, int_at_least,
+                           is_number, nonneg, positive, record, unit_interval, vec3)
 
 RUN = {
     "name": Key("run", "", "file-name stem of the snapshots (NAME.NNNN.h5)"),
@@ -162,9 +163,51 @@ REACCUMULATION = {
 
 MATERIAL_KEYS = _materials.MATERIAL_KEYS
 
+# The validated config: frozen records generated from the tables above.
+Settle = record("Settle", SETTLE, "[run.settle]: the end criterion of end_time = \"auto\".", module=__name__)
+Stabilisation = record("Stabilisation", STABILISATION, "[run.stabilisation]: a damped settling run of the target "
+                       "before the impact.", module=__name__)
+Run = record("Run", RUN, "[run]: times, outputs, integrator, precision, seed.",
+             tables={"settle": Settle, "stabilisation": Stabilisation}, module=__name__)
+Physics = record("Physics", PHYSICS, "[physics]: the model's switches and constants.", module=__name__)
+BodyConfig = record("BodyConfig", BODY, "One [[bodies]] table.", module=__name__)
+ImpactConfig = record("ImpactConfig", IMPACT, "[impact]: which body hits which, how fast, at what angle.",
+                      module=__name__)
+Reaccumulation = record("Reaccumulation", REACCUMULATION, "[reaccumulation]: the N-body phase of "
+                        "``jaxsph impact``.", module=__name__)
 
-def validate(raw: dict) -> dict:
-    """Check a parsed config against the schema; returns it with every default filled in."""
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated run config (:func:`validate`): every key present, defaults filled in, SI units.
+
+    ``materials`` maps a material name to its override tables (``[materials.NAME]``, the keyword
+    arguments of :func:`jaxsph.materials.library.material`); ``impact`` is None without an
+    ``[impact]`` section.  Change a value with :func:`dataclasses.replace` (or edit the raw dict and
+    validate again)."""
+
+    run: Run
+    physics: Physics
+    materials: dict
+    bodies: tuple
+    impact: ImpactConfig | None
+    reaccumulation: Reaccumulation
+
+    def body(self, name: str):
+        """The [[bodies]] table called ``name``."""
+        for b in self.bodies:
+            if b.name == name:
+                return b
+        raise KeyError(f"no body {name!r}; bodies: {[b.name for b in self.bodies]}")
+
+    @property
+    def target(self) -> str:
+        """The target's name: [impact].target, or the first body without an impact."""
+        return self.impact.target if self.impact is not None else self.bodies[0].name
+
+
+def validate(raw: dict) -> Config:
+    """Check a parsed config against the schema; returns it typed, with every default filled in."""
     known = {"run", "physics", "materials", "bodies", "impact", "reaccumulation"}
     for k in raw:
         if k not in known:
@@ -247,10 +290,16 @@ def validate(raw: dict) -> dict:
     if cfg["run"]["stabilisation"]["crossings"] > 0 and any(w != 0 for w in spin):
         raise ConfigError(f"run.stabilisation.crossings = {cfg['run']['stabilisation']['crossings']!r}: the damping "
                           f"would stop the spin {spin} rad/s of {target!r}; settle a spinning body without it")
-    return cfg
+    run = cfg["run"]
+    return Config(run=freeze(Run, {k: run[k] for k in RUN}, settle=freeze(Settle, run["settle"]),
+                             stabilisation=freeze(Stabilisation, run["stabilisation"])),
+                  physics=freeze(Physics, cfg["physics"]), materials=cfg["materials"],
+                  bodies=tuple(freeze(BodyConfig, b) for b in cfg["bodies"]),
+                  impact=None if cfg["impact"] is None else freeze(ImpactConfig, cfg["impact"]),
+                  reaccumulation=freeze(Reaccumulation, cfg["reaccumulation"]))
 
 
-def loads(text: str) -> dict:
+def loads(text: str) -> Config:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -258,7 +307,7 @@ def loads(text: str) -> dict:
     return validate(raw)
 
 
-def load(path: str) -> tuple[dict, str]:
+def load(path: str) -> tuple[Config, str]:
     """(validated config, its text)."""
     with open(path, encoding="utf-8") as f:
         text = f.read()

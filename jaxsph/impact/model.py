@@ -1,7 +1,8 @@
 """From a validated config to the pieces of a run: the material set, the bodies and the impact geometry,
-the solid-body model with every physics option of ``[physics]``, and the run's plan (end time, output times,
-the target's sound-crossing time, the impact energetics).  Both drivers build from here: the production run
-(:mod:`jaxsph.impact.runner`) and the differentiable experiment (:mod:`jaxsph.fit.experiment`)."""
+the solid-body model with every physics option of ``[physics]``, the time stepper of ``run.integrator``,
+and the run's plan (end time, output times, the target's sound-crossing time, the impact energetics).
+Both uses of the engine build from here: the production run (:mod:`jaxsph.impact.runner`) and the
+differentiable experiment (:mod:`jaxsph.fit.experiment`)."""
 
 from __future__ import annotations
 
@@ -13,63 +14,70 @@ import numpy as np
 from jaxsph import gravity as _gravity
 from jaxsph import io
 from jaxsph.impact import config as _config
+from jaxsph.impact.config import Config
 from jaxsph.impact.scenario import Body, Impact
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet, material
 from jaxsph.post import energetics
 from jaxsph.solids.solid import Solid
+from jaxsph.sph.integrate import Stepper, make_stepper
 from jaxsph.sph.equations import (ArtificialConductivity, ArtificialStress, BalsaraSwitch, MonaghanViscosity,
                                   TimeStepCriteria)
 
 
-def materials_of(cfg: dict) -> MaterialSet:
+def materials_of(cfg: Config) -> MaterialSet:
     names = []
-    for b in cfg["bodies"]:
-        if b["material"] not in names:
-            names.append(b["material"])
-    return MaterialSet(tuple(material(n, **cfg["materials"].get(n, {})) for n in names))
+    for b in cfg.bodies:
+        if b.material not in names:
+            names.append(b.material)
+    return MaterialSet(tuple(material(n, **cfg.materials.get(n, {})) for n in names))
 
 
-def bodies_of(cfg: dict) -> tuple[list[Body], Impact | None]:
-    imp = cfg["impact"]
+def bodies_of(cfg: Config) -> tuple[list[Body], Impact | None]:
+    imp = cfg.impact
     bodies = []
-    for b in cfg["bodies"]:
-        radius = b["radius"] if b["shape"] == "sphere" else None
-        axes = tuple(b["semi_axes"]) if b["shape"] == "ellipsoid" else None
-        bodies.append(Body(name=b["name"], material=b["material"], radius=radius, semi_axes=axes,
-                           particles=b["particles"], spacing=b["spacing"], lattice=b["lattice"], jitter=b["jitter"],
-                           position=tuple(b["position"]), velocity=tuple(b["velocity"]), spin=tuple(b["spin"]),
-                           hydrostatic=b["hydrostatic"]))
+    for b in cfg.bodies:
+        radius = b.radius if b.shape == "sphere" else None
+        axes = tuple(b.semi_axes) if b.shape == "ellipsoid" else None
+        bodies.append(Body(name=b.name, material=b.material, radius=radius, semi_axes=axes,
+                           particles=b.particles, spacing=b.spacing, lattice=b.lattice, jitter=b.jitter,
+                           position=tuple(b.position), velocity=tuple(b.velocity), spin=tuple(b.spin),
+                           hydrostatic=b.hydrostatic))
     impact = None
     if imp is not None:
         names = [b.name for b in bodies]
-        t = bodies[names.index(imp["target"])]
-        k = names.index(imp["projectile"])
+        t = bodies[names.index(imp.target)]
+        k = names.index(imp.projectile)
         if bodies[k].particles is None and bodies[k].spacing is None:
             bodies[k] = dataclasses.replace(bodies[k], spacing=t.lattice_spacing())
-        impact = Impact(imp["target"], imp["projectile"], float(imp["speed"]), float(imp["angle"]),
-                        None if imp["clearance"] == _config.AUTO else float(imp["clearance"]))
+        impact = Impact(imp.target, imp.projectile, float(imp.speed), float(imp.angle),
+                        None if imp.clearance == _config.AUTO else float(imp.clearance))
     return bodies, impact
 
 
-def model_of(cfg: dict, materials: MaterialSet, h0_max: float) -> Solid:
-    ph = cfg["physics"]
+def model_of(cfg: Config, materials: MaterialSet, h0_max: float) -> Solid:
+    ph = cfg.physics
     lim = lambda v: None if v == 0 else float(v)
-    grav_kw = {"direct": {"softening": ph["softening"]}, "mesh": {"cells": ph["gravity_cells"]}}
-    kw = dict(gravity=_gravity.make_gravity(ph["gravity"], **grav_kw.get(ph["gravity"], {})),
-              correction=ph["correction"], eta=ph["eta"], h_max=ph["h_max_factor"] * h0_max)
-    if ph["conductivity"] > 0:
-        kw["conductivity"] = ArtificialConductivity(alpha=float(ph["conductivity"]), signal=ph["conductivity_signal"])
-    if ph["viscosity_switch"] == "balsara":
+    grav_kw = {"direct": {"softening": ph.softening}, "mesh": {"cells": ph.gravity_cells}}
+    kw = dict(gravity=_gravity.make_gravity(ph.gravity, **grav_kw.get(ph.gravity, {})),
+              correction=ph.correction, eta=ph.eta, h_max=ph.h_max_factor * h0_max)
+    if ph.conductivity > 0:
+        kw["conductivity"] = ArtificialConductivity(alpha=float(ph.conductivity), signal=ph.conductivity_signal)
+    if ph.viscosity_switch == "balsara":
         kw["viscosity_switch"] = BalsaraSwitch()
-    if ph["artificial_stress"]:
-        kw["artificial_stress"] = ArtificialStress(kernel=CubicSpline(), epsilon=0.3, n=4.0, eta=ph["eta"])
-    if ph["conventions"] == "benz_asphaug":
+    if ph.artificial_stress:
+        kw["artificial_stress"] = ArtificialStress(kernel=CubicSpline(), epsilon=0.3, n=4.0, eta=ph.eta)
+    if ph.conventions == "benz_asphaug":
         # the other conventions bring their own viscosity, smoothing and time-step constants
-        kw.update(viscosity=MonaghanViscosity(alpha=ph["av_alpha"], beta=ph["av_beta"]), smoothing=ph["smoothing"],
-                  timestep=TimeStepCriteria(courant=ph["courant"], acceleration=lim(ph["acceleration_limit"]),
-                                            damage=lim(ph["damage_limit"]), stress=lim(ph["stress_limit"])))
-    return Solid.compatible(ph["conventions"], materials, **kw)
+        kw.update(viscosity=MonaghanViscosity(alpha=ph.av_alpha, beta=ph.av_beta), smoothing=ph.smoothing,
+                  timestep=TimeStepCriteria(courant=ph.courant, acceleration=lim(ph.acceleration_limit),
+                                            damage=lim(ph.damage_limit), stress=lim(ph.stress_limit)))
+    return Solid.compatible(ph.conventions, materials, **kw)
+
+
+def stepper_of(cfg: Config) -> Stepper:
+    """The time stepper of ``run.integrator``."""
+    return make_stepper(cfg.run.integrator)
 
 
 def crossing_time(body: Body, mat) -> float:
@@ -88,7 +96,7 @@ def crossing_time(body: Body, mat) -> float:
 class Plan:
     """Everything derived from the config before any compute."""
 
-    cfg: dict
+    cfg: Config
     text: str
     materials: MaterialSet
     bodies: list
@@ -100,7 +108,7 @@ class Plan:
     energetics: dict | None
 
 
-def plan(cfg: dict, text: str) -> Plan:
+def plan(cfg: Config, text: str) -> Plan:
     mats = materials_of(cfg)
     bodies, impact = bodies_of(cfg)
     for i, b in enumerate(bodies):
@@ -108,16 +116,16 @@ def plan(cfg: dict, text: str) -> Plan:
     names = [b.name for b in bodies]
     main = bodies[names.index(impact.target)] if impact else bodies[0]
     main_mat = mats.materials[[m.name for m in mats.materials].index(main.material)]
-    run = cfg["run"]
-    auto = run["end_time"] == _config.AUTO
-    t_max = 3600.0 * main.equivalent_radius / 50e3 if run["t_max"] == _config.AUTO else float(run["t_max"])
-    t_end = t_max if auto else float(run["end_time"])
-    bad = [t for t in run["output_times"] if t > t_end]
+    run = cfg.run
+    auto = run.end_time == _config.AUTO
+    t_max = 3600.0 * main.equivalent_radius / 50e3 if run.t_max == _config.AUTO else float(run.t_max)
+    t_end = t_max if auto else float(run.end_time)
+    bad = [t for t in run.output_times if t > t_end]
     if bad:
         raise _config.ConfigError(f"run.output_times = {bad}: outside the run [0, {t_end:g}] s")
-    dt_out = float(run["output_interval"])
+    dt_out = float(run.output_interval)
     k = int(math.floor(t_end / dt_out * (1 + 1e-12)))
-    outs = sorted({round(i * dt_out, 12) for i in range(1, k + 1)} | {float(t) for t in run["output_times"] if t > 0}
+    outs = sorted({round(i * dt_out, 12) for i in range(1, k + 1)} | {float(t) for t in run.output_times if t > 0}
                   | {t_end})
     en = None
     if impact is not None:
@@ -129,13 +137,12 @@ def plan(cfg: dict, text: str) -> Plan:
 
 
 
-def post_inputs(cfg: dict) -> dict:
+def post_inputs(cfg: Config) -> dict:
     """What the analysis (:mod:`jaxsph.post.analysis`) and the handoff (:mod:`jaxsph.nbody.handoff`) need to
     know of a run beyond its snapshots, as keyword arguments: the ``materials`` (reference densities
     rho0 and vaporisation energies per ``material_type``), the config's ``eta`` (h0 = eta (m/rho0)^(1/3),
     the friends-of-friends linking length) and the ``target`` body's name."""
-    target = cfg["impact"]["target"] if cfg["impact"] else cfg["bodies"][0]["name"]
-    return {"materials": materials_of(cfg), "eta": float(cfg["physics"]["eta"]), "target": target}
+    return {"materials": materials_of(cfg), "eta": float(cfg.physics.eta), "target": cfg.target}
 
 
 def run_inputs(out_dir: str) -> dict:

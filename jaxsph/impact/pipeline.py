@@ -30,6 +30,7 @@ import numpy as np
 
 from jaxsph.nbody import collisions as col
 from jaxsph.impact import config as _config
+from jaxsph.impact.config import Config, ImpactConfig, Reaccumulation
 from jaxsph.post import energetics
 from jaxsph import gravity as _gravity
 from jaxsph.nbody import handoff
@@ -45,24 +46,24 @@ from jaxsph.plotting import pyplot, save_figure
 REFERENCE = os.environ.get("JAXSPH_REFERENCE", os.path.join(os.path.dirname(os.path.dirname(__file__)), "data"))
 
 
-def nbody_model(rc: dict) -> ra.NBody:
+def nbody_model(rc: Reaccumulation) -> ra.NBody:
     """The N-body model of a validated ``[reaccumulation]`` table."""
-    grav = (_tree.TreeGravity(theta=float(rc["theta"])) if rc["gravity"] == "tree"
+    grav = (_tree.TreeGravity(theta=float(rc.theta)) if rc.gravity == "tree"
             else _gravity.DirectGravity())
-    rules = col.CollisionRules(mode=rc["collisions"], merge_speed=float(rc["merge_speed"]),
-                               restitution_normal=float(rc["restitution_normal"]),
-                               restitution_tangential=float(rc["restitution_tangential"]), passes=int(rc["passes"]))
-    return ra.NBody(gravity=grav, rules=rules, dt_max=float(rc["dt_max"]), accel_factor=float(rc["accel_factor"]),
-                    capacity=int(rc["capacity"]))
+    rules = col.CollisionRules(mode=rc.collisions, merge_speed=float(rc.merge_speed),
+                               restitution_normal=float(rc.restitution_normal),
+                               restitution_tangential=float(rc.restitution_tangential), passes=int(rc.passes))
+    return ra.NBody(gravity=grav, rules=rules, dt_max=float(rc.dt_max), accel_factor=float(rc.accel_factor),
+                    capacity=int(rc.capacity))
 
 
-def output_times(rc: dict) -> list[float]:
-    if rc["output_times"] != _config.AUTO:
-        return sorted(float(t) for t in rc["output_times"] if t < rc["end_time"])
-    return [10.0**k for k in range(1, 12) if 10.0**k < rc["end_time"]]
+def output_times(rc: Reaccumulation) -> list[float]:
+    if rc.output_times != _config.AUTO:
+        return sorted(float(t) for t in rc.output_times if t < rc.end_time)
+    return [10.0**k for k in range(1, 12) if 10.0**k < rc.end_time]
 
 
-def reaccumulate(cfg: dict, text: str, s: sp.Spheres, t0: float, out_dir: str, name: str, *,
+def reaccumulate(cfg: Config, text: str, s: sp.Spheres, t0: float, out_dir: str, name: str, *,
                  target_radius: float | None = None, progress: bool = True) -> tuple[ra.Result, dict]:
     """The N-body phase from spheres ``s`` at run time ``t0`` into ``out_dir`` (messages to its run.log)."""
     with log_to(os.path.join(out_dir, "run.log"), echo=progress):
@@ -70,16 +71,16 @@ def reaccumulate(cfg: dict, text: str, s: sp.Spheres, t0: float, out_dir: str, n
 
 
 def _reaccumulate(cfg, text, s, t0, out_dir, name, target_radius):
-    rc = cfg["reaccumulation"]
+    rc = cfg.reaccumulation
     model = nbody_model(rc)
     log = logger.info
-    if rc["aside_distance"] == _config.AUTO:
+    if rc.aside_distance == _config.AUTO:
         R = target_radius if target_radius else float(np.cbrt(np.sum(np.asarray(s.r) ** 3)))
         aside = 2.0 * R
     else:
-        aside = float(rc["aside_distance"])
-    log(f"N-body phase: {s.n} spheres, {rc['gravity']} gravity, collisions {rc['collisions']}, "
-        f"{rc['end_time']:.4g} s after the handoff (t = {t0:.4g} s); set aside beyond {aside:.4g} m")
+        aside = float(rc.aside_distance)
+    log(f"N-body phase: {s.n} spheres, {rc.gravity} gravity, collisions {rc.collisions}, "
+        f"{rc.end_time:.4g} s after the handoff (t = {t0:.4g} s); set aside beyond {aside:.4g} m")
     index = [0]
     rows: list[dict] = []
 
@@ -94,8 +95,8 @@ def _reaccumulate(cfg, text, s, t0, out_dir, name, target_radius):
         io.write_csv(os.path.join(out_dir, "nbody.csv"), rows, list(rows[0]))
 
     wall = time.perf_counter()
-    res = ra.run(model, s, float(rc["end_time"]), outputs=output_times(rc), aside_distance=aside,
-                 energy_tolerance=float(rc["energy_tolerance"]), on_output=on_output, log=log)
+    res = ra.run(model, s, float(rc.end_time), outputs=output_times(rc), aside_distance=aside,
+                 energy_tolerance=float(rc.energy_tolerance), on_output=on_output, log=log)
     info = {"wall_s": time.perf_counter() - wall, "steps": res.steps, "aside_distance_m": aside,
             "energy_error_final": res.history[-1]["energy_error"] if res.history else None}
     log(f"N-body phase done: {res.steps} steps, {info['wall_s']:.1f} s wall")
@@ -123,9 +124,10 @@ def sevecek2017():
 
 
 def outcome(bodies: dict, energetics_: dict | None, out_dir: str, *, t: float, plots: bool = True,
-            impact: dict | None = None, target_diameter: float | None = None, extra: dict | None = None) -> dict:
+            impact: ImpactConfig | None = None, target_diameter: float | None = None, extra: dict | None = None) -> dict:
     """Largest remnant, SFD and speeds of the final bodies; writes bodies.csv, figures and
-    outcome.json (with ``extra`` added)."""
+    outcome.json (with ``extra`` added).  With the run's ``impact`` and ``target_diameter`` [m] the SFD
+    figure shows Durda et al.'s nearest published run."""
     m, r, v = bodies["m"], bodies["r"], bodies["v"]
     order = np.argsort(-m, kind="stable")
     m, r, v, x = m[order], r[order], v[order], bodies["x"][order]
@@ -163,7 +165,7 @@ def _plots(out_dir, res, D, rel, m, impact, target_diameter):
     d = np.sort(D)[::-1]
     ax.loglog(d, np.arange(1, len(d) + 1), "k.-", drawstyle="steps-post", label=f"jaxsph, t = {res['time_s']:.3g} s")
     if impact and target_diameter and "Q_over_QstarD" in res:
-        ref = durda_reference(res["Q_over_QstarD"], impact["speed"], impact["angle"])
+        ref = durda_reference(res["Q_over_QstarD"], impact.speed, impact.angle)
         if ref is not None:
             sfd = np.asarray(ref["sfd"])
             ax.loglog(sfd[:, 0] * 1e3 * target_diameter / 100e3, sfd[:, 1], "--", color="tab:blue",
@@ -208,7 +210,7 @@ def _target_radius(p) -> float:
     return (p.bodies[names.index(p.impact.target)] if p.impact else p.bodies[0]).equivalent_radius
 
 
-def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: bool = True) -> dict:
+def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots: bool = True) -> dict:
     """Fragmentation, handoff, reaccumulation and analysis of ``cfg`` into ``out_dir``."""
     from jaxsph.post import analysis
 
@@ -217,14 +219,14 @@ def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: 
     t_sph = time.perf_counter() - wall
     inputs = _model.post_inputs(cfg)
     frag_summary = analysis.analyze_run(out_dir, **inputs, plots=plots)
-    rc = cfg["reaccumulation"]
-    name = cfg["run"]["name"]
+    rc = cfg.reaccumulation
+    name = cfg.run.name
     last = sph["snapshots"][-1]
-    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
-    s, hinfo = handoff.from_snapshot(last, inputs["materials"], eta=inputs["eta"], keep_intact=rc["keep_intact"],
-                                     intact_damage=rc["intact_damage"],
-                                     remove_vapour=rc["remove_vapour"],
-                                     vapour_energy=None if rc["vapour_energy"] == _config.AUTO else rc["vapour_energy"])
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
+    s, hinfo = handoff.from_snapshot(last, inputs["materials"], eta=inputs["eta"], keep_intact=rc.keep_intact,
+                                     intact_damage=rc.intact_damage,
+                                     remove_vapour=rc.remove_vapour,
+                                     vapour_energy=None if rc.vapour_energy == _config.AUTO else rc.vapour_energy)
     t0 = float(sph["t"])
     handoff.write(os.path.join(out_dir, f"{name}.handoff.h5"), s, hinfo, t0, text)
     p = _model.plan(cfg, text)
@@ -235,11 +237,11 @@ def impact(cfg: dict, text: str, out_dir: str, *, progress: bool = True, plots: 
              "total_wall_s": time.perf_counter() - wall,
              "fragmentation_phase": {k: frag_summary.get(k) for k in (
                  "largest_remnant_fof_fraction", "bound_mass_fraction", "mass_fraction_above_v_esc")}}
-    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
+    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg.impact,
                    target_diameter=2 * R, extra=extra)
 
 
-def reaccumulate_file(handoff_path: str, out_dir: str, cfg: dict | None = None, text: str | None = None, *,
+def reaccumulate_file(handoff_path: str, out_dir: str, cfg: Config | None = None, text: str | None = None, *,
                       progress: bool = True, plots: bool = True) -> dict:
     """Rerun the N-body phase alone from a handoff (or any sphere) snapshot."""
     import h5py
@@ -257,7 +259,7 @@ def reaccumulate_file(handoff_path: str, out_dir: str, cfg: dict | None = None, 
         text = stored
         cfg = _config.loads(text)
     # precision first: the spheres are read into the run's dtype
-    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
     s, attrs = sp.read_spheres(handoff_path)
     if os.path.exists(out_dir) and os.listdir(out_dir):
         raise runner.RunError(f"output directory {out_dir!r} is not empty")
@@ -265,10 +267,10 @@ def reaccumulate_file(handoff_path: str, out_dir: str, cfg: dict | None = None, 
     p = _model.plan(cfg, text)
     R = _target_radius(p)
     t0 = float(attrs.get("time", 0.0))
-    res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg["run"]["name"], target_radius=R, progress=progress)
+    res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg.run.name, target_radius=R, progress=progress)
     extra = {"nbody_wall_s": ninfo["wall_s"], "nbody_steps": ninfo["steps"], "source": handoff_path}
     if attrs.get("handoff"):  # the handoff's own record (vapour left out there still counts in M_tot)
         h = attrs["handoff"]
         extra["handoff"] = json.loads(h.decode() if isinstance(h, bytes) else h)
-    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg["impact"],
+    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg.impact,
                    target_diameter=2 * R, extra=extra)

@@ -48,11 +48,11 @@ import numpy as np
 from jaxsph import __version__, io
 from jaxsph.logs import Progress, log_to, logger as log
 from jaxsph.impact import config as _config
-from jaxsph.impact.model import Plan, model_of, plan
+from jaxsph.impact.config import Config
+from jaxsph.impact.model import Plan, model_of, plan, stepper_of
 from jaxsph import gravity as _gravity
 from jaxsph.sph import neighbors
 from jaxsph.impact.hydrostatic import stabilise
-from jaxsph.sph.integrate import make_stepper
 from jaxsph.impact.scenario import build
 from jaxsph.sph.simulate import simulate
 from jaxsph.state import ParticleState
@@ -91,17 +91,17 @@ def diagnostics(state, model, t: float, step: int, dt: float, wall: float, rebui
 
 
 def settled(history: list[dict], t: float, p: Plan) -> bool:
-    s = p.cfg["run"]["settle"]
-    if t < s["min_crossings"] * p.crossing:
+    s = p.cfg.run.settle
+    if t < s.min_crossings * p.crossing:
         return False
-    window = s["window_crossings"] * p.crossing
+    window = s.window_crossings * p.crossing
     earlier = [r for r in history if r["time"] <= t - window * (1 - 1e-9)]
     if not earlier:
         return False
     a, b = earlier[-1], history[-1]
-    return (abs(b["mean_damage"] - a["mean_damage"]) <= s["tolerance"]
-            and abs(b["damaged_fraction"] - a["damaged_fraction"]) <= s["tolerance"]
-            and abs(b["E_kin"] - a["E_kin"]) <= s["flow_tolerance"] * max(abs(b["E_kin"]), 1e-300))
+    return (abs(b["mean_damage"] - a["mean_damage"]) <= s.tolerance
+            and abs(b["damaged_fraction"] - a["damaged_fraction"]) <= s.tolerance
+            and abs(b["E_kin"] - a["E_kin"]) <= s.flow_tolerance * max(abs(b["E_kin"]), 1e-300))
 
 
 # -- the output directory ---------------------------------------------------------------------------
@@ -114,11 +114,11 @@ def _body_velocities(state, body, bodies) -> dict:
             for i, b in enumerate(bodies)}
 
 
-def _stabilise_target(cfg: dict, p: Plan, scene, log) -> tuple[ParticleState, dict]:
+def _stabilise_target(cfg: Config, p: Plan, scene, log) -> tuple[ParticleState, dict]:
     """The scene with its target settled by ``hydrostatic.stabilise`` (alone, in its own rest
     frame); positions, densities, energies, h and stress come back, the velocities stay the
     scene's (its centre-of-mass motion), damage and flaws stay unset.  Returns its cost too."""
-    st = cfg["run"]["stabilisation"]
+    st = cfg.run.stabilisation
     names = [b.name for b in scene.bodies]
     k = names.index(p.impact.target) if p.impact else 0
     idx = np.flatnonzero(scene.body == k)
@@ -126,16 +126,16 @@ def _stabilise_target(cfg: dict, p: Plan, scene, log) -> tuple[ParticleState, di
                                  scene.state)
     sub = dataclasses.replace(sub, v=jnp.zeros_like(sub.v))
     model = model_of(cfg, p.materials, float(np.max(np.asarray(scene.state.h))))
-    duration = st["crossings"] * p.crossing
-    log(f"stabilisation of {names[k]!r} ({len(idx)} particles): {duration:.4g} s ({st['crossings']:g} crossing "
-        f"times), damping {st['damping'] / p.crossing:.4g} /s")
-    s = stabilise(model, make_stepper(cfg["run"]["integrator"]), sub, duration, st["damping"] / p.crossing,
-                  radius=scene.bodies[k].equivalent_radius, skin=cfg["run"]["skin"], progress=False)
+    duration = st.crossings * p.crossing
+    log(f"stabilisation of {names[k]!r} ({len(idx)} particles): {duration:.4g} s ({st.crossings:g} crossing "
+        f"times), damping {st.damping / p.crossing:.4g} /s")
+    s = stabilise(model, stepper_of(cfg), sub, duration, st.damping / p.crossing,
+                  radius=scene.bodies[k].equivalent_radius, skin=cfg.run.skin, progress=False)
     put = lambda full, part: jnp.asarray(full).at[idx].set(part)
     state = dataclasses.replace(scene.state, x=put(scene.state.x, s.state.x), rho=put(scene.state.rho, s.state.rho),
                                 u=put(scene.state.u, s.state.u), h=put(scene.state.h, s.state.h),
                                 S=None if scene.state.S is None else put(scene.state.S, s.state.S))
-    info = {"duration_s": duration, "damping_per_s": st["damping"] / p.crossing, "steps": s.steps,
+    info = {"duration_s": duration, "damping_per_s": st.damping / p.crossing, "steps": s.steps,
             "wall_s": s.wall, "residual_rms_speed_m_s": s.rms_speed, "residual_max_speed_m_s": s.max_speed,
             "free_fall_speed_m_s": s.free_fall_speed}
     log(f"stabilisation done: {s.steps} steps, {s.wall:.1f} s wall; residual speeds rms {s.rms_speed:.3g} m/s, "
@@ -190,13 +190,13 @@ class _Start:
     info: dict  # run.json
 
 
-def _stored_config(cfg: dict | None, out_dir: str) -> tuple[dict, str]:
+def _stored_config(cfg: Config | None, out_dir: str) -> tuple[Config, str]:
     """The config of the run in ``out_dir``; a ``cfg`` given beside it must be the same."""
     with open(os.path.join(out_dir, "config.toml"), encoding="utf-8") as f:
         stored_text = f.read()
     stored = _config.loads(stored_text)
     if cfg is not None and cfg != stored:
-        diff = sorted(k for k in set(cfg) | set(stored) if cfg.get(k) != stored.get(k))
+        diff = [f.name for f in dataclasses.fields(stored) if getattr(cfg, f.name) != getattr(stored, f.name)]
         raise RunError(f"--resume {out_dir!r}: the given config differs from the run's config.toml "
                        f"(sections {diff}); resume without a config or with the same one")
     return stored, stored_text
@@ -215,13 +215,13 @@ def _resumed(out_dir: str, name: str, diag_path: str) -> _Start:
     return _Start(state, body, t0, step0, int(io.SNAPSHOT_NAME.search(last).group(1)) + 1, spec, history, info)
 
 
-def _fresh(cfg: dict, text: str, p: Plan, out_dir: str) -> _Start:
-    dtype = np.float64 if cfg["run"]["precision"] == "float64" else np.float32
-    scene = build(p.bodies, p.materials, jax.random.key(cfg["run"]["seed"]), impact=p.impact,
-                  eta=cfg["physics"]["eta"], max_flaws=cfg["run"]["max_flaws"], dtype=dtype)
+def _fresh(cfg: Config, text: str, p: Plan, out_dir: str) -> _Start:
+    dtype = np.float64 if cfg.run.precision == "float64" else np.float32
+    scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact,
+                  eta=cfg.physics.eta, max_flaws=cfg.run.max_flaws, dtype=dtype)
     state, body = scene.state, scene.body
     stabilised = None
-    if cfg["run"]["stabilisation"]["crossings"] > 0:
+    if cfg.run.stabilisation.crossings > 0:
         state, stabilised = _stabilise_target(cfg, p, scene, log.info)
     with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
         f.write(text)
@@ -237,7 +237,7 @@ def _fresh(cfg: dict, text: str, p: Plan, out_dir: str) -> _Start:
     with open(os.path.join(out_dir, "run.json"), "w", encoding="utf-8") as f:
         json.dump(info, f, indent=2)
     log.info(f"jaxsph {__version__}: {state.n} particles ({info['particles_per_body']}), "
-             f"{cfg['run']['precision']}, end {'auto, at most ' if p.auto else ''}{p.t_end:.4g} s")
+             f"{cfg.run.precision}, end {'auto, at most ' if p.auto else ''}{p.t_end:.4g} s")
     if p.energetics:
         e = p.energetics
         law = (f", Q*_D = {e['QstarD']:.4g} J/kg [{e['QstarD_law']}], Q/Q*_D = {e['Q_over_QstarD']:.4g}"
@@ -251,18 +251,18 @@ def expected_end(p: Plan) -> float | None:
     crossing times (None for a fixed end)."""
     if not p.auto:
         return None
-    return min(p.cfg["run"]["settle"]["min_crossings"] * p.crossing, p.t_end)
+    return min(p.cfg.run.settle.min_crossings * p.crossing, p.t_end)
 
 
-def run(cfg: dict, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
+def run(cfg: Config | None, text: str, out_dir: str, *, resume: bool = False, progress: bool = True) -> dict:
     """Run the fragmentation phase of ``cfg`` into ``out_dir`` (or continue it: ``resume``, ``cfg`` None or the
     run's own config); returns the final state, the diagnostics history and the stop reason."""
     _check_out_dir(out_dir, resume)
     if resume:
         cfg, text = _stored_config(cfg, out_dir)
-    jax.config.update("jax_enable_x64", cfg["run"]["precision"] == "float64")
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
     p = plan(cfg, text)
-    name = cfg["run"]["name"]
+    name = cfg.run.name
     os.makedirs(out_dir, exist_ok=True)
     diag_path = os.path.join(out_dir, "diagnostics.csv")
     with log_to(os.path.join(out_dir, "run.log"), echo=progress):
@@ -275,7 +275,7 @@ def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, re
     # the fields as they are (dataclasses.astuple would deep-copy the state and the history)
     state, body, t0, step0, index, spec, history, info = (getattr(start, f.name) for f in dataclasses.fields(start))
     model = model_of(cfg, p.materials, info["h0_max"])
-    stepper = make_stepper(cfg["run"]["integrator"])
+    stepper = stepper_of(cfg)
     prog = Progress(t0, p.t_end, enabled=progress, expected_end=expected_end(p))
     wall0 = time.perf_counter()
     rebuilds = int(history[-1]["rebuilds"]) if history else 0
@@ -301,7 +301,7 @@ def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, re
     try:
         if not resume:
             spec, nl0 = neighbors.allocate(model.space, state.x, state.h, state.active,
-                                           skin_fraction=cfg["run"]["skin"], batch_size=model.batch_size)
+                                           skin_fraction=cfg.run.skin, batch_size=model.batch_size)
             write(state, 0.0, 0, 0.0, nl0)
             history.append(diagnostics(state, model, 0.0, 0, 0.0, 0.0, 0))
             io.write_csv(diag_path, history, DIAGNOSTICS)
@@ -313,7 +313,7 @@ def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, re
         for t_out in remaining:
             prog.step_offset = step
             state, sinfo = simulate(model, stepper, state, t_out, t0=t, on_output=keep, progress=prog, spec=spec,
-                                    steps_per_report=cfg["run"]["steps_per_report"], skin=cfg["run"]["skin"])
+                                    steps_per_report=cfg.run.steps_per_report, skin=cfg.run.skin)
             spec = sinfo["spec"]
             step += sinfo["steps"]
             rebuilds += sinfo["rebuilds"]
@@ -329,9 +329,9 @@ def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, re
                      f"{os.path.basename(path)}; mean D = {row['mean_damage']:.4f}, fully damaged "
                      f"{100 * row['damaged_fraction']:.1f} % of mass, E/E0 - 1 = {row['E_tot'] / e0 - 1:.2e}")
             if p.auto and settled(history, t, p):
-                stop_reason = (f"damage and flow settled (damage change <= {cfg['run']['settle']['tolerance']:g}, "
-                               f"kinetic energy <= {cfg['run']['settle']['flow_tolerance']:g} over "
-                               f"{cfg['run']['settle']['window_crossings']:g} crossing times)")
+                stop_reason = (f"damage and flow settled (damage change <= {cfg.run.settle.tolerance:g}, "
+                               f"kinetic energy <= {cfg.run.settle.flow_tolerance:g} over "
+                               f"{cfg.run.settle.window_crossings:g} crossing times)")
                 break
         else:
             if p.auto:

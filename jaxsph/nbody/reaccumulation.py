@@ -64,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxsph.capacity import grow_until_fits
 from jaxsph.nbody import collisions as col
 from jaxsph.nbody import spheres as sp
 from jaxsph.gravity import tree as tr
@@ -373,6 +374,8 @@ def final_bodies(res: Result) -> dict:
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+MAX_CAPACITY_DOUBLINGS = 12  # 32 candidates per body at the default -> 131 072
+
 DIAGNOSTICS = ("t", "step", "dt", "active", "aside", "merges", "bounces", "pending", "largest_mass",
                "kinetic", "potential", "dissipated", "absorbed", "removed", "energy_error", "dissipated_aside",
                "clump_mass", "wall")
@@ -429,15 +432,24 @@ def run(model: NBody, s: sp.Spheres, t_end: float, *, t_start: float = 0.0, outp
             f"  aside {row['aside']:6d}  merges {row['merges']:6d}  bounces {row['bounces']:6d}"
             f"  |dE|/E {abs(row['energy_error']):.1e}  wall {row['wall']:.0f} s")
 
+    def doubled(model, c_try):
+        model = dataclasses.replace(model, capacity=2 * model.capacity)
+        log(f"  collision candidates exceeded the capacity at t = {float(c.t):.4g} s; "
+            f"capacity -> {model.capacity}, steps redone")
+        return model
+
+    def too_many_candidates(c_try, model, grows):
+        return RuntimeError(f"N-body phase: more than {model.capacity} collision candidates per body at "
+                            f"t = {float(c.t):.4g} s after {grows} doublings of the capacity: the bodies overlap "
+                            f"in bulk (check the handoff's radii, reaccumulation.capacity)")
+
     for t_stop in stops:
         while float(c.t) < t_stop and bool(jnp.any(c.s.active)):
             # traced arguments: a new output time or check length must not recompile
-            c_try = segment(model, c, jnp.asarray(t_stop, c.t.dtype), jnp.asarray(k_steps, jnp.int32))
-            if bool(c_try.overflow):
-                model = dataclasses.replace(model, capacity=2 * model.capacity)
-                log(f"  collision candidates exceeded the capacity at t = {float(c.t):.4g} s; "
-                    f"capacity -> {model.capacity}, steps redone")
-                continue
+            c_try, model, _ = grow_until_fits(
+                lambda m: segment(m, c, jnp.asarray(t_stop, c.t.dtype), jnp.asarray(k_steps, jnp.int32)), model,
+                fits=lambda r: not bool(r.overflow), grow=doubled, limit=MAX_CAPACITY_DOUBLINGS,
+                fail=too_many_candidates)
             c, went, gone = set_aside(model, c_try, aside_distance)
             removed += gone
             # check often while bodies leave, rarely once none does

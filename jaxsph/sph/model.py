@@ -1,7 +1,6 @@
 """What the engine asks of a model: the :class:`Model` protocol.
 
-The run loop (:func:`jaxsph.sph.simulate.simulate`, and :func:`~jaxsph.sph.simulate.integrate_steps` for
-gradients) and the steppers of :mod:`jaxsph.sph.integrate` call nothing else, so any pytree with these
+The step loop (:mod:`jaxsph.sph.engine`, both its policies) and the steppers of :mod:`jaxsph.sph.integrate` call nothing else, so any pytree with these
 members runs through both: :class:`jaxsph.sph.equations.Hydro` (fluids) and
 :class:`jaxsph.solids.solid.Solid` (elastic-plastic solids with fracture) are the two the package has.
 """

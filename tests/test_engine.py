@@ -1,0 +1,126 @@
+"""One step loop, two policies (``jaxsph.sph.engine``), one driver, one grow-and-retry helper.
+
+What would break if the production run and the differentiable experiment drifted apart again:
+the two policies must take the same steps where neither has to reject or redo one; the driver
+must run either policy and re-allocate when a capacity overflows mid-run (the fixed-capacity
+policy freezing at its last good state, as the adaptive one stops there); and the experiment
+must step with the integrator its config names.
+"""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import lattice
+from jaxsph.capacity import grow_until_fits
+from jaxsph.impact import config
+from jaxsph.materials.library import MaterialSet, gas
+from jaxsph.space import Space
+from jaxsph.sph import neighbors
+from jaxsph.sph.engine import OK, OVERFLOW, Adaptive, FixedSteps
+from jaxsph.sph.equations import Hydro, TimeStepCriteria
+from jaxsph.sph.integrate import Leapfrog, PredictorCorrector
+from jaxsph.sph.simulate import simulate
+from jaxsph.state import make_state
+from test_integrate import sound_waves as periodic_sound_waves
+
+
+def sound_waves():
+    """test_integrate's periodic box of sound waves, with its gas model."""
+    st, space = periodic_sound_waves()
+    return st, Hydro(MaterialSet((gas(5 / 3),)), space=space, timestep=TimeStepCriteria(courant=0.2))
+
+
+def test_the_two_policies_take_the_same_steps():
+    # Where no step goes stale, the adaptive policy never rejects and the fixed one never redoes:
+    # both take the model's own step sizes, so they agree to round-off (the lists they rebuild
+    # may order neighbours differently: sums in another order, 1e-13 relative measured).
+    st, model = sound_waves()
+    pc = PredictorCorrector()
+    a, ia = simulate(model, pc, st, 0.2, progress=False)
+    f, fi = simulate(model, pc, st, 0.2, progress=False, policy=FixedSteps(n_steps=500))
+    assert ia["steps"] == fi["steps"] > 10
+    for name in ("x", "v", "rho", "u", "h"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(f, name))
+        assert np.max(np.abs(x - y)) <= 1e-10 * max(1.0, np.max(np.abs(x))), name
+
+
+def test_driver_and_experiment_run_the_same_fixed_policy_bit_for_bit():
+    st, model = sound_waves()
+    pc = PredictorCorrector()
+    policy = FixedSteps(n_steps=400, chunk=20, list_limit=0.5)
+    via_driver, info = simulate(model, pc, st, 0.15, progress=False, policy=policy)
+    spec, nl = neighbors.allocate(model.space, st.x, st.h, st.active, skin_fraction=0.2, batch_size=model.batch_size)
+    assert spec == info["spec"]
+    alone, _, _, status = policy.advance(model, pc, spec, st, nl, pc.init(model, st, nl), 0.0, 0.15, 0)
+    assert int(status.code) == OK and float(status.t) == 0.15 and int(status.step) == info["steps"]
+    for name in ("x", "v", "rho", "u", "h"):
+        assert np.array_equal(np.asarray(getattr(via_driver, name)), np.asarray(getattr(alone, name))), name
+
+
+def _collapsing_cube(n=6):
+    """A cube of gas falling inwards at fixed h: neighbour counts grow ~8x by t = 0.1."""
+    dx = 1.0 / n
+    x = lattice.cubic_box((0, 0, 0), (1, 1, 1), dx) - 0.5
+    v = -5.0 * x
+    model = Hydro(MaterialSet((gas(5 / 3),)), space=Space(), smoothing="fixed",
+                  timestep=TimeStepCriteria(courant=0.2))
+    return make_state(x, v, dx**3, 1.0, 1e-4, 1.3 * dx), model
+
+
+@pytest.mark.parametrize("policy", [Adaptive(steps=50), FixedSteps(n_steps=50)], ids=["adaptive", "fixed"])
+def test_driver_reallocates_when_the_list_overflows_mid_run(policy):
+    st, model = _collapsing_cube()
+    pc = PredictorCorrector()
+    spec, nl = neighbors.allocate(model.space, st.x, st.h, st.active, skin_fraction=0.2, batch_size=model.batch_size)
+    # on its own, the policy stops at the overflow and keeps the last good state
+    s, nl2, _, status = policy.advance(model, pc, spec, st, nl, pc.init(model, st, nl), 0.0, 0.1, 0)
+    assert int(status.code) == OVERFLOW and 0.0 < float(status.t) < 0.1
+    assert bool(jnp.all(jnp.isfinite(s.x)))
+    # the driver re-allocates and goes on to the end
+    out, info = simulate(model, pc, st, 0.1, progress=False, policy=policy)
+    assert info["reallocations"] >= 1 and info["spec"].max_neighbors > spec.max_neighbors
+    r0 = np.linalg.norm(np.asarray(st.x), axis=1).max()
+    r1 = np.linalg.norm(np.asarray(out.x), axis=1).max()
+    assert 0.3 * r0 < r1 < 0.8 * r0  # it did collapse (free fall at -5 x would give 0.5)
+
+
+def test_grow_until_fits_grows_then_refuses():
+    calls = []
+
+    def run(cap):
+        calls.append(cap)
+        return cap >= 10
+
+    result, cap, grows = grow_until_fits(run, 2, fits=bool, grow=lambda c, r: 2 * c, limit=5,
+                                         fail=lambda r, c, g: RuntimeError(f"{c} after {g}"))
+    assert result and cap == 16 and grows == 3 and calls == [2, 4, 8, 16]
+    with pytest.raises(RuntimeError, match="8 after 2"):
+        grow_until_fits(run, 2, fits=bool, grow=lambda c, r: 2 * c, limit=2,
+                        fail=lambda r, c, g: RuntimeError(f"{c} after {g}"))
+
+
+def test_experiment_steps_with_the_configs_integrator():
+    from jaxsph.fit.experiment import make_experiment
+
+    raw = config.preset("seed-1km", particles=60)
+    raw["run"]["integrator"] = "leapfrog"
+    exp = make_experiment(config.validate(raw), end_time=0.01)
+    assert isinstance(exp.stepper, Leapfrog)
+    s, diag = exp.run({})
+    assert not bool(diag["bad"]) and not bool(diag["shortened"]) and bool(jnp.all(jnp.isfinite(s.x)))
+
+
+def test_the_validated_config_is_typed_and_frozen():
+    cfg = config.loads(config.preset_text("seed-1km"))
+    assert cfg.run.end_time == "auto" and cfg.run.settle.min_crossings == 5.0
+    assert cfg.body("projectile").radius == 37.0 and cfg.target == "target"
+    assert cfg.bodies[0].position == (0.0, 0.0, 0.0)  # lists become tuples
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.run.seed = 3
+    changed = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, seed=3))
+    assert changed.run.seed == 3 and cfg.run.seed == 0 and changed != cfg
+    # the record's docstring is generated from the schema, with units
+    assert "end_time [s]" in config.Run.__doc__ and "speed [m/s]" in config.ImpactConfig.__doc__
