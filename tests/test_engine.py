@@ -124,3 +124,25 @@ def test_the_validated_config_is_typed_and_frozen():
     assert changed.run.seed == 3 and cfg.run.seed == 0 and changed != cfg
     # the record's docstring is generated from the schema, with units
     assert "end_time [s]" in config.Run.__doc__ and "speed [m/s]" in config.ImpactConfig.__doc__
+
+
+@pytest.mark.slow  # three mesh-gravity settling runs: ~3 min on 2 cores
+def test_experiment_starts_from_the_runs_settled_target(tmp_path):
+    # [run.stabilisation] reaches the experiment: it starts from the target the production run settles
+    from jaxsph import io
+    from jaxsph.fit.experiment import make_experiment
+    from jaxsph.impact import runner
+
+    # the seed's 100 km comparison: hydrostatic bodies under mesh gravity, the target settled first
+    raw = config.preset("seed-100km", particles=60)
+    raw["run"].update({"end_time": 1e-2, "output_interval": 1e-2, "stabilisation": {"crossings": 0.5}})
+    cfg = config.validate(raw)
+    runner.run(cfg, config.to_text(raw), str(tmp_path / "run"), progress=False)
+    settled, _ = io.read_snapshot(io.snapshots(str(tmp_path / "run"))[0])
+    exp = make_experiment(cfg, end_time=1e-2)
+    plain = make_experiment(config.validate(dict(raw, run=dict(raw["run"], stabilisation={}))), end_time=1e-2)
+    target = ~np.asarray(exp.geometry.is_projectile)
+    rho_run, rho_exp = np.asarray(settled.rho)[target], np.asarray(exp.state.rho)[target]
+    # the run settles in the centre-of-mass frame, the experiment in the target's: round-off apart
+    assert np.max(np.abs(rho_exp - rho_run)) <= 1e-9 * rho_run.max()
+    assert np.max(np.abs(np.asarray(plain.state.rho)[target] - rho_run)) > 1e-6 * rho_run.max()  # it settled

@@ -16,7 +16,8 @@ policy (:class:`jaxsph.sph.engine.FixedSteps`: a ``lax.scan`` with two-level
 checkpointing), the Weibull flaw count relaxed by ``fracture.width``.  The
 model and the stepper are the ones ``jaxsph run`` builds from the same config
 (:mod:`jaxsph.impact.model`), so every physics and integrator option of a run
-reaches an experiment.
+reaches an experiment, and a config with ``[run.stabilisation]`` starts from the
+target the run settles (``impact.model.stabilised_target``).
 
 Steps.  The time step is the model's own (Courant, acceleration and damage
 criteria), further capped so that no particle moves more than half of its
@@ -50,7 +51,7 @@ from jaxtyping import Array, Float, Int
 from jaxsph.capacity import grow_until_fits
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
-from jaxsph.impact.model import model_of, plan, stepper_of
+from jaxsph.impact.model import model_of, plan, stabilised_target, stepper_of
 from jaxsph.impact.scenario import build
 from jaxsph.sph import neighbors
 from jaxsph.sph.engine import OK, NONFINITE, FixedSteps
@@ -216,6 +217,9 @@ def _geometry(cfg: Config, dtype):
     p = plan(cfg, "")
     scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact,
                   eta=cfg.physics.eta, max_flaws=cfg.run.max_flaws, dtype=dtype, com_frame=False)
+    if cfg.run.stabilisation.crossings > 0:
+        # the same settled target the production run starts from ([run.stabilisation])
+        scene = dataclasses.replace(scene, state=stabilised_target(cfg, p, scene, lambda msg: None)[0])
     names = [b.name for b in scene.bodies]
     t = scene.bodies[names.index(p.impact.target)]
     pr = scene.bodies[names.index(p.impact.projectile)]

@@ -9,17 +9,21 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxsph import gravity as _gravity
 from jaxsph import io
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
+from jaxsph.impact.hydrostatic import stabilise
 from jaxsph.impact.scenario import Body, Impact
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet, material
 from jaxsph.post import energetics
 from jaxsph.solids.solid import Solid
+from jaxsph.state import ParticleState
 from jaxsph.sph.integrate import Stepper, make_stepper
 from jaxsph.sph.equations import (ArtificialConductivity, ArtificialStress, BalsaraSwitch, MonaghanViscosity,
                                   TimeStepCriteria)
@@ -135,6 +139,37 @@ def plan(cfg: Config, text: str) -> Plan:
                                 main_mat.rho0, main.material, impact.angle)
     return Plan(cfg, text, mats, bodies, impact, t_end, auto, outs, crossing_time(main, main_mat), en)
 
+
+
+def stabilised_target(cfg: Config, p: Plan, scene, log) -> tuple[ParticleState, dict]:
+    """The scene's state with its target settled by ``hydrostatic.stabilise`` for
+    ``run.stabilisation.crossings`` sound-crossing times (alone, in its own rest frame); positions,
+    densities, energies, h and stress come back, the velocities stay the scene's (its centre-of-mass
+    motion), damage and flaws stay unset.  Returns its cost and residual speeds too.  The production
+    run and the experiment both start from it."""
+    st = cfg.run.stabilisation
+    names = [b.name for b in scene.bodies]
+    k = names.index(p.impact.target) if p.impact else 0
+    idx = np.flatnonzero(scene.body == k)
+    sub = jax.tree_util.tree_map(lambda a: a[idx] if getattr(a, "ndim", 0) and a.shape[0] == scene.state.n else a,
+                                 scene.state)
+    sub = dataclasses.replace(sub, v=jnp.zeros_like(sub.v))
+    model = model_of(cfg, p.materials, float(np.max(np.asarray(scene.state.h))))
+    duration = st.crossings * p.crossing
+    log(f"stabilisation of {names[k]!r} ({len(idx)} particles): {duration:.4g} s ({st.crossings:g} crossing "
+        f"times), damping {st.damping / p.crossing:.4g} /s")
+    s = stabilise(model, stepper_of(cfg), sub, duration, st.damping / p.crossing,
+                  radius=scene.bodies[k].equivalent_radius, skin=cfg.run.skin, progress=False)
+    put = lambda full, part: jnp.asarray(full).at[idx].set(part)
+    state = dataclasses.replace(scene.state, x=put(scene.state.x, s.state.x), rho=put(scene.state.rho, s.state.rho),
+                                u=put(scene.state.u, s.state.u), h=put(scene.state.h, s.state.h),
+                                S=None if scene.state.S is None else put(scene.state.S, s.state.S))
+    info = {"duration_s": duration, "damping_per_s": st.damping / p.crossing, "steps": s.steps,
+            "wall_s": s.wall, "residual_rms_speed_m_s": s.rms_speed, "residual_max_speed_m_s": s.max_speed,
+            "free_fall_speed_m_s": s.free_fall_speed}
+    log(f"stabilisation done: {s.steps} steps, {s.wall:.1f} s wall; residual speeds rms {s.rms_speed:.3g} m/s, "
+        f"max {s.max_speed:.3g} m/s (free-fall scale sqrt(GM/R) = {s.free_fall_speed:.3g} m/s), then set to rest")
+    return state, info
 
 
 def post_inputs(cfg: Config) -> dict:

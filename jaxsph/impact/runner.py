@@ -42,17 +42,15 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxsph import __version__, io
 from jaxsph.logs import Progress, log_to, logger as log
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
-from jaxsph.impact.model import Plan, model_of, plan, stepper_of
+from jaxsph.impact.model import Plan, model_of, plan, stabilised_target, stepper_of
 from jaxsph import gravity as _gravity
 from jaxsph.sph import neighbors
-from jaxsph.impact.hydrostatic import stabilise
 from jaxsph.impact.scenario import build
 from jaxsph.sph.simulate import simulate
 from jaxsph.state import ParticleState
@@ -112,35 +110,6 @@ def _body_velocities(state, body, bodies) -> dict:
     v = np.asarray(state.v, np.float64)
     return {b.name: ((m[body == i, None] * v[body == i]).sum(0) / m[body == i].sum()).tolist()
             for i, b in enumerate(bodies)}
-
-
-def _stabilise_target(cfg: Config, p: Plan, scene, log) -> tuple[ParticleState, dict]:
-    """The scene with its target settled by ``hydrostatic.stabilise`` (alone, in its own rest
-    frame); positions, densities, energies, h and stress come back, the velocities stay the
-    scene's (its centre-of-mass motion), damage and flaws stay unset.  Returns its cost too."""
-    st = cfg.run.stabilisation
-    names = [b.name for b in scene.bodies]
-    k = names.index(p.impact.target) if p.impact else 0
-    idx = np.flatnonzero(scene.body == k)
-    sub = jax.tree_util.tree_map(lambda a: a[idx] if getattr(a, "ndim", 0) and a.shape[0] == scene.state.n else a,
-                                 scene.state)
-    sub = dataclasses.replace(sub, v=jnp.zeros_like(sub.v))
-    model = model_of(cfg, p.materials, float(np.max(np.asarray(scene.state.h))))
-    duration = st.crossings * p.crossing
-    log(f"stabilisation of {names[k]!r} ({len(idx)} particles): {duration:.4g} s ({st.crossings:g} crossing "
-        f"times), damping {st.damping / p.crossing:.4g} /s")
-    s = stabilise(model, stepper_of(cfg), sub, duration, st.damping / p.crossing,
-                  radius=scene.bodies[k].equivalent_radius, skin=cfg.run.skin, progress=False)
-    put = lambda full, part: jnp.asarray(full).at[idx].set(part)
-    state = dataclasses.replace(scene.state, x=put(scene.state.x, s.state.x), rho=put(scene.state.rho, s.state.rho),
-                                u=put(scene.state.u, s.state.u), h=put(scene.state.h, s.state.h),
-                                S=None if scene.state.S is None else put(scene.state.S, s.state.S))
-    info = {"duration_s": duration, "damping_per_s": st.damping / p.crossing, "steps": s.steps,
-            "wall_s": s.wall, "residual_rms_speed_m_s": s.rms_speed, "residual_max_speed_m_s": s.max_speed,
-            "free_fall_speed_m_s": s.free_fall_speed}
-    log(f"stabilisation done: {s.steps} steps, {s.wall:.1f} s wall; residual speeds rms {s.rms_speed:.3g} m/s, "
-        f"max {s.max_speed:.3g} m/s (free-fall scale sqrt(GM/R) = {s.free_fall_speed:.3g} m/s), then set to rest")
-    return state, info
 
 
 def _check_out_dir(out_dir: str, resume: bool) -> None:
@@ -222,7 +191,7 @@ def _fresh(cfg: Config, text: str, p: Plan, out_dir: str) -> _Start:
     state, body = scene.state, scene.body
     stabilised = None
     if cfg.run.stabilisation.crossings > 0:
-        state, stabilised = _stabilise_target(cfg, p, scene, log.info)
+        state, stabilised = stabilised_target(cfg, p, scene, log.info)
     with open(os.path.join(out_dir, "config.toml"), "w", encoding="utf-8") as f:
         f.write(text)
     info = {"version": __version__, "particles": int(state.n),
