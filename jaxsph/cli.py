@@ -17,16 +17,19 @@
     jaxsph qstar --material basalt --radii 0.1,10,1000 --speeds 5000 --out DIR   Q*_D by bisection
     jaxsph materials            list the material library (SI units, sources)
     jaxsph --version
+
+Compiled programs are kept in ~/.cache/jaxsph/xla (``JAXSPH_CACHE_DIR`` elsewhere, ``off`` for none), so
+a second run of the same preset and size starts without recompiling (jaxsph.compile_cache).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import argparse
+import dataclasses
 import json
 import sys
 
-from jaxsph import __version__
+from jaxsph import __version__, compile_cache
 
 def _verify(args) -> int:
     import jax
@@ -256,7 +259,8 @@ def _floats(text: str, flag: str) -> list[float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH for solid-body collisions.")
+    ap = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH for solid-body collisions.",
+                                 epilog="Compiled programs are cached in ~/.cache/jaxsph/xla (JAXSPH_CACHE_DIR=PATH or off).")
     ap.add_argument("--version", action="version", version=f"jaxsph {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -370,6 +374,7 @@ def main(argv=None) -> int:
     from jaxsph.sph.simulate import SimulationError
 
     args = build_parser().parse_args(argv)
+    compile_cache.enable()
     try:
         return args.func(args)
     except (ValueError, OSError, RunError, SimulationError, CalibrationError) as exc:

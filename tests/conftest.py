@@ -1,9 +1,14 @@
 import gc
+import os
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# the command line keeps compiled programs on disk (jaxsph.compile_cache): a fresh folder per test
+# session keeps the suite independent of earlier runs and of the user's own cache
+os.environ.setdefault("JAXSPH_CACHE_DIR", tempfile.mkdtemp(prefix="jaxsph-test-xla-"))
 
 
 @pytest.fixture(autouse=True, scope="module")
