@@ -127,6 +127,8 @@ def main(argv=None):
     loop_wall = time.perf_counter() - t0
     st = out[3]
     k_done = int(st.step)
+    # the rebuild rate of the measured steps (the warm-up's differs: the projectile was still in flight)
+    rebuild_rate = int(st.rebuilds) / max(1, k_done)
     t_k = float(st.t)
     loop_per_step = loop_wall / k_done
     # the driver over the same simulated time, in the production run's segments of steps_per_report

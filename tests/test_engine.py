@@ -9,6 +9,7 @@ must step with the integrator its config names.
 
 import dataclasses
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -54,7 +55,10 @@ def test_driver_and_experiment_run_the_same_fixed_policy_bit_for_bit():
     via_driver, info = simulate(model, pc, st, 0.15, progress=False, policy=policy)
     spec, nl = neighbors.allocate(model.space, st.x, st.h, st.active, skin_fraction=0.2, batch_size=model.batch_size)
     assert spec == info["spec"]
-    alone, _, _, status = policy.advance(model, pc, spec, st, nl, pc.init(model, st, nl), 0.0, 0.15, 0)
+    # the driver compiles the first derivative evaluation, so the comparison must too (eager and
+    # compiled evaluations differ at round-off: XLA fuses)
+    carry = eqx.filter_jit(pc.init)(model, st, nl)
+    alone, _, _, status = policy.advance(model, pc, spec, st, nl, carry, 0.0, 0.15, 0)
     assert int(status.code) == OK and float(status.t) == 0.15 and int(status.step) == info["steps"]
     for name in ("x", "v", "rho", "u", "h"):
         assert np.array_equal(np.asarray(getattr(via_driver, name)), np.asarray(getattr(alone, name))), name

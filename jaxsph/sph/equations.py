@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet
 from jaxsph.sph.neighbors import NeighborList
-from jaxsph.sph.pairs import pair_sum
+from jaxsph.sph.pairs import default_batch_size, pair_sum
 from jaxsph.space import Space
 from jaxsph.state import Fields, ParticleState
 
@@ -429,7 +429,7 @@ class Hydro(eqx.Module):
     h_max: float = eqx.field(static=True, default=float("inf"))
     u_floor: float = eqx.field(static=True, default=-float("inf"))
     timestep: TimeStepCriteria = eqx.field(static=True, default=TimeStepCriteria())
-    batch_size: int = eqx.field(static=True, default=1024)
+    batch_size: int = eqx.field(static=True, default_factory=default_batch_size)  # pairs.BATCH_SIZE
     gravity: Any = None  # a ``gravity`` method (e.g. DirectGravity) or None: self-gravity off
     # velocity damping delta [1/s]: dv/dt gains -delta v (a stabilisation stage,
     # ``hydrostatic.stabilise``); 0 in every physical run

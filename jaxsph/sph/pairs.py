@@ -34,6 +34,16 @@ import jax.numpy as jnp
 
 PairFn = Callable[[dict, dict, Any], dict]
 
+# Particles per block of the pair loop, per backend.  On XLA:CPU blocks of ~1 024 keep a block's
+# gathered neighbour fields in cache (the fastest layout measured on 2 cores); an accelerator wants
+# one block large enough to fill it.  Memory, not physics: results do not depend on it.
+BATCH_SIZE = {"cpu": 1024, "gpu": 1 << 16, "tpu": 1 << 16}
+
+
+def default_batch_size() -> int:
+    """:data:`BATCH_SIZE` of the default JAX backend."""
+    return BATCH_SIZE.get(jax.default_backend(), 1024)
+
 
 def _masked_sum(c, mask):
     return jax.tree_util.tree_map(lambda v: jnp.sum(jnp.where(mask, v, jnp.zeros_like(v)), axis=-1), c)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from typing import Callable, Iterable
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from jaxsph.capacity import grow_until_fits
@@ -33,6 +34,18 @@ class SimulationError(RuntimeError):
     def __init__(self, msg, state=None, t=None, step=None, particles=None):
         super().__init__(msg)
         self.state, self.t, self.step, self.particles = state, t, step, particles
+
+
+# Compiled, not dispatched op by op: eagerly, the first derivative evaluation of a 1e4-particle solid
+# took 0.8 s (10 s on its first call) against 0.1 s compiled, once per output segment of a run.
+@eqx.filter_jit
+def _fresh_list(spec: CellListSpec, model: Model, state: ParticleState):
+    return neighbors.build(spec, model.space, state.x, state.h, state.active)
+
+
+@eqx.filter_jit
+def _first_carry(model: Model, stepper: Stepper, state: ParticleState, nlist):
+    return stepper.init(model, state, nlist)
 
 
 def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float, *, t0: float = 0.0,
@@ -56,11 +69,11 @@ def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float,
         raise ValueError(f"output times must lie in [{t0}, {t_end}], got {outs[0]} .. {outs[-1]}")
     nlist = None
     if spec is not None:
-        nlist = neighbors.build(spec, model.space, state.x, state.h, state.active)
+        nlist = _fresh_list(spec, model, state)
     if nlist is None or bool(nlist.overflow):
         spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
                                          batch_size=model.batch_size, minimum=spec)
-    carry = stepper.init(model, state, nlist)
+    carry = _first_carry(model, stepper, state, nlist)
     dtype = state.x.dtype
     t = jnp.asarray(t0, dtype)
     step = jnp.int32(0)
