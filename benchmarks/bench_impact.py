@@ -2,7 +2,7 @@
 particle-updates per second and peak memory (issue 4).
 
     python benchmarks/bench_impact.py --particles 20000 [--precision float32] [--end-time 1.25]
-        [--stress-limit 0.5] [--out DIR]
+        [--stress-limit 0.5] [--out DIR] [--compile-cache DIR]
 
 The run is ``jaxsph run --preset seed-1km`` with the given overrides (the
 default end is the preset's automatic criterion: damage settled, see
@@ -37,7 +37,13 @@ def main(argv=None):
                     help="override a config key (TOML value), e.g. --set physics.damage_limit=0")
     ap.add_argument("--out", help="run directory (default: a temporary one)")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--compile-cache", dest="compile_cache", metavar="DIR",
+                    help="keep compiled programs in DIR (jaxsph.compile_cache; run twice to see a warm start)")
     args = ap.parse_args(argv)
+    if args.compile_cache:
+        from jaxsph import compile_cache
+
+        compile_cache.enable(args.compile_cache)
     raw = config.preset("seed-1km", args.particles)
     raw["run"]["precision"] = args.precision
     if args.end_time:
@@ -65,6 +71,7 @@ def main(argv=None):
               "particle_updates_per_s": n * res["steps"] / wall, "peak_rss_MiB": round(peak),
               "mean_damage_end": rows[-1]["mean_damage"], "energy_error_end": rows[-1]["E_tot"] / rows[0]["E_tot"] - 1,
               "stress_limit": args.stress_limit, "overrides": args.set,
+              "compile_cache": args.compile_cache,
               "largest_remnant_fof_fraction": None, "bound_mass_fraction": None, "machine": f"{platform.node()} {platform.processor()} "
                                                           f"{os.cpu_count()} cores", "out": out}
     from jaxsph.impact.model import run_inputs

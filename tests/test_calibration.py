@@ -164,6 +164,8 @@ def test_twin_experiment_recovers_weibull_m_and_shear_modulus(tmp_path):
 TWIN_TOLERANCE = 0.05
 
 
+# slow: 105 s on 2 cores (compiles the experiment, its gradient and the reporting); the default run stays under ~15 minutes, .ci/run runs it
+@pytest.mark.slow
 def test_one_iteration_at_60_particles_writes_every_output(tmp_path):
     """The whole driver in the default run: twin reference, reverse-mode gradient, the optimiser's step, the
     checkpoint, trajectory, result and figures, on 60 particles over 0.05 s (about a minute, mostly XLA)."""

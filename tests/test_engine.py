@@ -106,6 +106,8 @@ def test_grow_until_fits_grows_then_refuses():
                         fail=lambda r, c, g: RuntimeError(f"{c} after {g}"))
 
 
+# slow: 35 s on 2 cores; the default run stays under ~15 minutes, .ci/run runs it
+@pytest.mark.slow
 def test_experiment_steps_with_the_configs_integrator():
     from jaxsph.fit.experiment import make_experiment
 

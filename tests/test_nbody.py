@@ -344,6 +344,8 @@ output_times = [50.0]
 """
 
 
+# slow: 94 s on 2 cores (SPH, handoff and N-body compiled twice); the default run stays under ~15 minutes, .ci/run runs it
+@pytest.mark.slow
 def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys):
     out = str(tmp_path / "run")
     cfgp = tmp_path / "tiny.toml"

@@ -62,6 +62,20 @@ def test_clustered_with_variable_h():
     check(Space(), x, h)
 
 
+@pytest.mark.parametrize("space", [Space(), periodic_box((0, 0, 0), (6.0, 6.0, 6.0))])
+def test_a_few_particles_of_large_h_do_not_coarsen_the_cells(space):
+    # the seed case after contact: one particle's h 1.55x the rest's made every cell 3.7x larger
+    # by volume; such "wide" particles are searched by brute force instead, the list stays exact
+    x = rng.uniform(0, 6, (1500, 3))
+    h = np.full(1500, 0.12)
+    h[[3, 700, 1499]] = [0.5, 0.3, 0.19]
+    spec, nl = check(space, x, h)
+    sized_for_all = neighbors.grid_shape(space, x, h, np.ones(1500, bool), 0.1, wide_capacity=0)
+    assert spec.grid[0] > sized_for_all[0]
+    assert int(neighbors.longest_range(spec, space, jnp.asarray(x), jnp.asarray(h), jnp.ones(1500, bool))) \
+        == int(nl.max_range)
+
+
 def test_all_in_one_cell():
     check(Space(), rng.uniform(0, 0.1, (80, 3)), 1.0)
 

@@ -3,7 +3,12 @@
 Design (measured on the 2-core CPU machine; BENCHMARKS.md, "Against the targets of issue 2"):
 
 * Particles are binned into cells no smaller than the largest cutoff and
-  sorted by their linear cell index (x fastest).  The 3 cells of a row along
+  sorted by their linear cell index (x fastest).  "Largest" leaves out the
+  ``wide_capacity`` particles of largest h: in the seed case one particle of
+  1.55x the common h made every cell 3.7x larger by volume (a build of 1.5 s
+  instead of 0.32 s at 1e4 particles).  Those *wide* particles stay out of
+  the cells; each gets its row from a brute-force scan and every other
+  particle tests them directly, so the list is the same set of pairs.  The 3 cells of a row along
   x are then one contiguous range of sorted particles, so the 27 neighbour
   cells are 9 index ranges and no dense per-cell buffer is needed.
 * Open (unbounded) axes use a grid of fixed *shape* whose origin and cell
@@ -52,6 +57,7 @@ class CellListSpec:
     batch_size: int = 1024
     cells_per_cutoff: int = 1  # c: cells of size cutoff/c, searched +-c cells per axis
     isolated_capacity: int = 256  # isolated particles given their exact clearance per build
+    wide_capacity: int = 128  # particles of the largest h kept out of the cells (``build``)
 
     def __post_init__(self):
         if min(self.grid) < 1 or self.range_capacity < 1 or self.max_neighbors < 1:
@@ -121,6 +127,15 @@ def _cell_geometry(space: Space, grid, x, active, rc):
     return origins, sizes, too_fine
 
 
+def _r2(space: Space, dx: list):
+    """|dx|^2 from the three components of a separation (minimum image on periodic axes)."""
+    r2 = 0.0
+    for a in range(3):
+        d = space.wrap_component(dx[a], a)
+        r2 = r2 + d * d
+    return r2
+
+
 def _cell_coords(space: Space, grid, x, origins, sizes):
     coords = []
     for a in range(3):
@@ -133,89 +148,170 @@ def _cell_coords(space: Space, grid, x, origins, sizes):
     return coords
 
 
-@eqx.filter_jit
-def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"],
-          active: Bool[Array, " n"]) -> NeighborList:
-    """Build the padded neighbour list (jittable; capacities from ``spec``)."""
+def _cell_h(h, active, wide_capacity: int, xp=jnp):
+    """The smoothing length the cells are sized for: the largest ``h`` once the
+    ``wide_capacity`` largest are set aside (at least the smallest active ``h``), so a few
+    particles of large ``h`` do not coarsen every cell.  Works on numpy and jax arrays."""
+    n = h.shape[0]
+    hs = xp.sort(xp.where(active, h, -xp.inf))[::-1]
+    lowest = xp.min(xp.where(active, h, xp.inf))
+    return xp.where(xp.any(active), xp.maximum(hs[min(wide_capacity, n - 1)], lowest), 1.0)
+
+
+class _Binning(eqx.Module):
+    """Particles sorted by cell: what :func:`build` and :func:`longest_range` share."""
+
+    h_cell: Float[Array, ""]
+    wide: Bool[Array, " n"]
+    narrow: Bool[Array, " n"]
+    too_fine: Bool[Array, ""]
+    cell: tuple  # (cx, cy, cz) of every particle, clipped into the grid
+    order: Int[Array, " n"]  # particle at each sorted position
+    rank: Int[Array, " n"]  # sorted position of each particle
+    start: Int[Array, " ncell+1"]  # first sorted position of each cell (wide and inactive last)
+
+
+def _bin(spec: CellListSpec, space: Space, x, h, active) -> _Binning:
     n = x.shape[0]
     nx, ny, nz = spec.grid
     ncell = nx * ny * nz
-    hmax = jnp.max(jnp.where(active, h, 0.0))
-    skin = jnp.asarray(spec.skin_fraction, x.dtype)
-    rc = 2.0 * hmax * (1.0 + skin)
-
-    cpc = spec.cells_per_cutoff
-    origins, sizes, too_fine = _cell_geometry(space, spec.grid, x, active, rc / cpc)
+    h_cell = _cell_h(h, active, min(spec.wide_capacity, n))
+    wide = active & (h > h_cell)
+    narrow = active & ~wide
+    rc = 2.0 * h_cell * (1.0 + spec.skin_fraction)
+    origins, sizes, too_fine = _cell_geometry(space, spec.grid, x, active, rc / spec.cells_per_cutoff)
     cx, cy, cz = _cell_coords(space, spec.grid, x, origins, sizes)
-    cid = jnp.where(active, cx + nx * (cy + ny * cz), ncell)
+    # only narrow particles are binned: every candidate range holds narrow particles only, so
+    # no per-candidate activity test (and its gather) is needed
+    cid = jnp.where(narrow, cx + nx * (cy + ny * cz), ncell)
     order = jnp.argsort(cid, stable=True).astype(jnp.int32)
+    rank = jnp.zeros(n, jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
     start = jnp.searchsorted(cid[order], jnp.arange(ncell + 1), side="left").astype(jnp.int32)
-    # Candidates are read from cell-sorted copies: contiguous ranges, cache-friendly gathers.
-    xs_sorted = [x[order, a] for a in range(3)]
-    h_sorted = h[order]
-    act_sorted = active[order]
+    return _Binning(h_cell, wide, narrow, too_fine, (cx, cy, cz), order, rank, start)
 
-    # Static list of neighbour-cell "ranges": (x-lo offset, x-hi offset, dy, dz).
+
+def _ranges(spec: CellListSpec, space: Space, start, ci, cj, ck) -> list:
+    """(first, end) sorted positions of the candidate ranges of a particle in cell (ci, cj, ck):
+    the 3 (2c+1 with ``cells_per_cutoff`` c) cells of a row along x are one contiguous range.
+    Broadcasts over arrays of cells."""
+    nx, ny, nz = spec.grid
+    cpc = spec.cells_per_cutoff
     if space.periodic[0]:
         xgroups = [(d, d) for d in _axis_offsets(True, nx, cpc)]
     else:
         xgroups = [(-cpc, cpc)]
-    ranges = [(xl, xh, dy, dz) for (xl, xh) in xgroups
-              for dy in _axis_offsets(space.periodic[1], ny, cpc)
-              for dz in _axis_offsets(space.periodic[2], nz, cpc)]
+    out = []
+    for (xl, xh) in xgroups:
+        for dy in _axis_offsets(space.periodic[1], ny, cpc):
+            for dz in _axis_offsets(space.periodic[2], nz, cpc):
+                if space.periodic[0]:
+                    c_lo = c_hi = jnp.mod(ci + xl, nx)
+                else:
+                    c_lo = jnp.maximum(ci + xl, 0)
+                    c_hi = jnp.minimum(ci + xh, nx - 1)
+                ok = jnp.array(True)
+                cjj, ckk = cj + dy, ck + dz
+                if space.periodic[1]:
+                    cjj = jnp.mod(cjj, ny)
+                else:
+                    ok = ok & (cjj >= 0) & (cjj < ny)
+                if space.periodic[2]:
+                    ckk = jnp.mod(ckk, nz)
+                else:
+                    ok = ok & (ckk >= 0) & (ckk < nz)
+                base = nx * (jnp.clip(cjj, 0, ny - 1) + ny * jnp.clip(ckk, 0, nz - 1))
+                s = start[base + c_lo]
+                out.append((s, jnp.where(ok, start[base + c_hi + 1], s)))
+    return out
+
+
+@eqx.filter_jit
+def longest_range(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"],
+                  active: Bool[Array, " n"]) -> Int[Array, ""]:
+    """The longest candidate range of any narrow particle: the ``range_capacity`` that
+    :func:`build` needs with ``spec.grid`` (cheap: no distance test)."""
+    b = _bin(spec, space, x, h, active)
+    longest = jnp.zeros(x.shape[0], jnp.int32)
+    for s, e in _ranges(spec, space, b.start, *b.cell):
+        longest = jnp.maximum(longest, e - s)
+    return jnp.max(jnp.where(b.narrow, longest, 0))
+
+
+@eqx.filter_jit
+def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"],
+          active: Bool[Array, " n"]) -> NeighborList:
+    """Build the padded neighbour list (jittable; capacities from ``spec``).
+
+    Cells are sized for :func:`_cell_h`; the (at most ``spec.wide_capacity``) active
+    particles of larger ``h`` are *wide*: they are left out of the cells, their rows are
+    found by a brute-force scan over all particles, and every other particle tests them
+    directly, so the list is the same set of pairs as with cells sized for the largest ``h``.
+    """
+    n = x.shape[0]
+    skin = jnp.asarray(spec.skin_fraction, x.dtype)
+    w_cap = min(spec.wide_capacity, n)
+    b = _bin(spec, space, x, h, active)
+    order, rank, narrow = b.order, b.rank, b.narrow
+    # Candidates are read from cell-sorted copies: contiguous ranges, cache-friendly gathers.
+    xs_sorted = [x[order, a] for a in range(3)]
+    h_sorted = h[order]
+
+    # the wide particles, tested by every narrow one (padding entries: -1, never within reach)
+    (wid,) = jnp.nonzero(b.wide, size=w_cap, fill_value=-1)
+    w_ok = wid >= 0
+    xw = [jnp.where(w_ok, x[jnp.maximum(wid, 0), a], jnp.inf) for a in range(3)]
+    hw = jnp.where(w_ok, h[jnp.maximum(wid, 0)], 0.0)
+
     lr = spec.range_capacity
     k_cap = spec.max_neighbors
     slots = jnp.arange(lr, dtype=jnp.int32)
     xs = [x[:, a] for a in range(3)]
 
     def per_particle(args):
-        i, ci, cj, ck, hi, act = args
+        i, ci, cj, ck, hi, mine = args
         xi = [xs[a][i] for a in range(3)]
         cand, valid, longest = [], [], jnp.int32(0)
-        for (xl, xh, dy, dz) in ranges:
-            if space.periodic[0]:
-                c_lo = c_hi = jnp.mod(ci + xl, nx)
-            else:
-                c_lo = jnp.maximum(ci + xl, 0)
-                c_hi = jnp.minimum(ci + xh, nx - 1)
-            ok = jnp.array(True)
-            cjj, ckk = cj + dy, ck + dz
-            if space.periodic[1]:
-                cjj = jnp.mod(cjj, ny)
-            else:
-                ok = ok & (cjj >= 0) & (cjj < ny)
-            if space.periodic[2]:
-                ckk = jnp.mod(ckk, nz)
-            else:
-                ok = ok & (ckk >= 0) & (ckk < nz)
-            cjj = jnp.clip(cjj, 0, ny - 1)
-            ckk = jnp.clip(ckk, 0, nz - 1)
-            base = nx * (cjj + ny * ckk)
-            s = start[base + c_lo]
-            e = jnp.where(ok, start[base + c_hi + 1], s)
+        for s, e in _ranges(spec, space, b.start, ci, cj, ck):
             longest = jnp.maximum(longest, e - s)
             pos = s + slots
             valid.append(pos < e)
             cand.append(jnp.minimum(pos, n - 1))
         pos = jnp.concatenate(cand)
         valid = jnp.concatenate(valid)
-        cand = order[pos]
-        r2 = 0.0
-        for a in range(3):
-            d = space.wrap_component(xi[a] - xs_sorted[a][pos], a)
-            r2 = r2 + d * d
-        cut = 2.0 * jnp.maximum(hi, h_sorted[pos]) * (1.0 + skin)
-        mask = valid & act & act_sorted[pos] & (cand != i) & (r2 < cut * cut)
+
+        def within(dx, hj):
+            cut = 2.0 * jnp.maximum(hi, hj) * (1.0 + skin)
+            return _r2(space, dx) < cut * cut
+
+        near = valid & (pos != rank[i]) & within([xi[a] - xs_sorted[a][pos] for a in range(3)], h_sorted[pos])
+        near_w = w_ok & within([xi[a] - xw[a] for a in range(3)], hw)
+        mask = mine & jnp.concatenate([near, near_w])
         count = jnp.sum(mask, dtype=jnp.int32)
         (where,) = jnp.nonzero(mask, size=k_cap, fill_value=-1)
-        row = jnp.where(where >= 0, cand[jnp.maximum(where, 0)], i)
+        c = pos.shape[0]
+        from_cells = order[pos[jnp.clip(where, 0, c - 1)]]
+        from_wide = wid[jnp.clip(where - c, 0, w_cap - 1)]
+        row = jnp.where(where < 0, i, jnp.where(where < c, from_cells, from_wide))
         return row.astype(jnp.int32), count, longest
 
-    args = (jnp.arange(n, dtype=jnp.int32), cx, cy, cz, h, active)
+    args = (jnp.arange(n, dtype=jnp.int32), *b.cell, h, narrow)
     idx, count, longest = jax.lax.map(per_particle, args, batch_size=min(spec.batch_size, n))
+
+    def wide_row(w):
+        ww = jnp.maximum(w, 0)
+        cut = 2.0 * jnp.maximum(h, h[ww]) * (1.0 + skin)
+        r2 = _r2(space, [x[:, a] - x[ww, a] for a in range(3)])
+        mask = (w >= 0) & active & (jnp.arange(n) != ww) & (r2 < cut * cut)
+        (where,) = jnp.nonzero(mask, size=k_cap, fill_value=-1)
+        return jnp.where(where < 0, ww, where).astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
+
+    rows_w, count_w = jax.lax.map(wide_row, wid, batch_size=min(64, w_cap))
+    at = jnp.where(w_ok, wid, n)  # padding entries scatter out of range (dropped)
+    idx = idx.at[at].set(rows_w, mode="drop")
+    count = count.at[at].set(count_w, mode="drop")
     max_count = jnp.max(count)
-    max_range = jnp.max(longest)
-    overflow = too_fine | (max_range > lr) | (max_count > k_cap)
+    max_range = jnp.max(jnp.where(narrow, longest, 0))
+    overflow = b.too_fine | (max_range > lr) | (max_count > k_cap)
     budget = _isolated_budget(space, x, h, active, count, skin, spec.isolated_capacity)
     return NeighborList(idx=idx, x_ref=x, h_ref=h, skin=skin, overflow=overflow,
                         max_count=max_count, max_range=max_range, count=count, budget=budget)
@@ -235,11 +331,7 @@ def _isolated_budget(space: Space, x, h, active, count, skin, capacity: int):
 
     def clearance(i):
         ii = jnp.maximum(i, 0)
-        d2 = 0.0
-        for a in range(3):
-            d = space.wrap_component(x[:, a] - x[ii, a], a)
-            d2 = d2 + d * d
-        gap = jnp.sqrt(d2) - 2.0 * jnp.maximum(h, h[ii])
+        gap = jnp.sqrt(_r2(space, [x[:, a] - x[ii, a] for a in range(3)])) - 2.0 * jnp.maximum(h, h[ii])
         gap = jnp.where(act_all & (jnp.arange(n) != ii), gap, jnp.inf)
         return jnp.min(gap)
 
@@ -269,12 +361,13 @@ def staleness(nlist: NeighborList, space: Space, x: Float[Array, "n 3"], h: Floa
 
 
 def grid_shape(space: Space, x: np.ndarray, h: np.ndarray, active: np.ndarray, skin_fraction: float,
-               max_cells: int | None = None, cells_per_cutoff: int = 1) -> tuple[int, int, int]:
-    """Cells per axis for the current particle cloud (eager)."""
+               max_cells: int | None = None, cells_per_cutoff: int = 1,
+               wide_capacity: int = CellListSpec.wide_capacity) -> tuple[int, int, int]:
+    """Cells per axis for the current particle cloud (eager), sized as :func:`build` sizes them."""
     n_act = max(int(active.sum()), 1)
     hmax = float(np.max(np.where(active, h, 0.0))) if active.any() else 1.0
-    rc = 2.0 * hmax * (1.0 + skin_fraction)
-    cell = rc / cells_per_cutoff
+    rc = 2.0 * hmax * (1.0 + skin_fraction)  # a wide particle's cutoff, for the periodic check
+    cell = 2.0 * float(_cell_h(h, active, wide_capacity, np)) * (1.0 + skin_fraction) / cells_per_cutoff
     if max_cells is None:
         max_cells = max(8 * n_act, 64)
     dims = []
@@ -305,8 +398,8 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
              minimum: CellListSpec | None = None) -> tuple[CellListSpec, NeighborList]:
     """Choose capacities for the current particles and build the list (eager).
 
-    Runs cheap trial builds to measure the longest candidate range and the
-    largest neighbour count exactly, then sizes both with ``headroom``.
+    Measures the longest candidate range (:func:`longest_range`) and, with one trial build,
+    the largest neighbour count exactly, then sizes both with ``headroom``.
     ``minimum`` (the spec that just overflowed) keeps capacities from shrinking,
     so a run's re-allocations converge instead of alternating (each one is a
     recompilation).
@@ -317,8 +410,8 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     grid = grid_shape(space, np.asarray(x), np.asarray(h), np.asarray(active), skin_fraction,
                       cells_per_cutoff=cells_per_cutoff)
     spec = CellListSpec(grid, 1, 1, skin_fraction, batch_size, cells_per_cutoff)
-    nl = build(spec, space, x, h, active)
-    spec = dataclasses.replace(spec, range_capacity=max(1, int(math.ceil(int(nl.max_range) * headroom))))
+    longest = int(longest_range(spec, space, x, h, active))
+    spec = dataclasses.replace(spec, range_capacity=max(1, int(math.ceil(longest * headroom))))
     nl = build(spec, space, x, h, active)
     spec = dataclasses.replace(spec, max_neighbors=max(1, int(math.ceil(int(nl.max_count) * headroom))))
     if minimum is not None:
@@ -330,4 +423,4 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     return spec, nl
 
 
-__all__ = ["CellListSpec", "NeighborList", "build", "allocate", "staleness", "grid_shape"]
+__all__ = ["CellListSpec", "NeighborList", "build", "allocate", "longest_range", "staleness", "grid_shape"]
