@@ -34,9 +34,14 @@ import jax.numpy as jnp
 
 PairFn = Callable[[dict, dict, Any], dict]
 
-# Particles per block of the pair loop, per backend.  On XLA:CPU blocks of ~1 024 keep a block's
-# gathered neighbour fields in cache (the fastest layout measured on 2 cores); an accelerator wants
-# one block large enough to fill it.  Memory, not physics: results do not depend on it.
+# Particles per block of the pair loop, per backend.  On XLA:CPU smaller blocks keep more of a
+# block's gathered fields in cache (presumably why): one solid RHS of the seed case ran 1.9x (1e4) and 2.2x (2e4) faster in blocks of
+# 128 than of 1 024, yet the test suite took 1.8x as long with 128 and a cold 1e4 run 1.3x; the
+# tests hit hardest were compile-bound (BENCHMARKS.md, issue 16; the cause is not checked: perhaps
+# lax.map compiling its body again for the remainder when the block does not divide the particle
+# count).  1 024 stays until that is understood.  An
+# accelerator wants one block large enough to fill it.  Memory, not physics: results do not
+# depend on it.
 BATCH_SIZE = {"cpu": 1024, "gpu": 1 << 16, "tpu": 1 << 16}
 
 
