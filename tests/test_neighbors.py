@@ -190,3 +190,48 @@ def test_finer_cells_same_list(space):
     spec, nl = neighbors.allocate(space, jnp.asarray(x), jnp.asarray(h), jnp.ones(400, bool), skin_fraction=0.1,
                                   cells_per_cutoff=2)
     assert listed(nl) == brute_force(space, x, h, np.ones(400, bool), 0.1)
+
+
+@pytest.mark.parametrize("word_bits", [32, 64])
+def test_first_true_is_nonzero_with_a_size(word_bits):
+    """The build's packed-word compaction against jnp.nonzero: random masks of lengths that are
+    and are not multiples of the word, sparse and dense, more True entries than slots, none."""
+    import jax
+
+    from jaxsph.sph.blocks import map_in_blocks
+
+    rng = np.random.default_rng(3)
+    for c, size, p in [(2018, 168, 0.06), (64, 10, 0.5), (65, 70, 0.9), (1, 3, 1.0), (300, 5, 0.0), (129, 129, 1.0)]:
+        mask = jnp.asarray(rng.random((37, c)) < p)
+        mask = mask.at[0].set(True).at[1].set(False)
+        want = np.asarray(jax.vmap(lambda m: jnp.nonzero(m, size=size, fill_value=-1)[0])(mask))
+        got = np.asarray(map_in_blocks(lambda m: neighbors.first_true(m, size, word_bits), mask, 8))
+        np.testing.assert_array_equal(got, want, err_msg=f"c={c}, size={size}, p={p}")
+
+
+def test_map_in_blocks_traces_its_body_once_and_matches_vmap():
+    """Blocks that do not divide the length: one trace (lax.map with a remainder traces twice),
+    results equal to a plain vmap, padded rows dropped."""
+    import jax
+
+    from jaxsph.sph.blocks import block_layout, map_in_blocks
+
+    traces = []
+
+    def body(args):
+        traces.append(1)
+        i, v = args
+        return {"s": jnp.sum(v) * i, "v": v[::-1]}
+
+    for n, block in [(10, 3), (7, 7), (5, 16), (1024, 128), (1025, 128)]:
+        traces.clear()
+        xs = (jnp.arange(n, dtype=jnp.float64), jnp.arange(4.0 * n).reshape(n, 4))
+        got = jax.jit(lambda xs: map_in_blocks(body, xs, block))(xs)
+        want = jax.vmap(body)(xs)
+        assert len(traces) == 2  # the vmap's trace above, and one of map_in_blocks
+        for k in want:
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]))
+        blocks, rows = block_layout(n, block)
+        assert rows <= block and blocks * rows - n < blocks
+    with pytest.raises(ValueError, match="block_size"):
+        block_layout(10, 0)

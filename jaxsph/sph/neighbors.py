@@ -44,6 +44,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxsph.space import Space
+from jaxsph.sph.blocks import map_in_blocks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +135,43 @@ def _r2(space: Space, dx: list):
         d = space.wrap_component(dx[a], a)
         r2 = r2 + d * d
     return r2
+
+
+def first_true(mask: Bool[Array, " c"], size: int, word_bits: int | None = None) -> Int[Array, " size"]:
+    """Positions of the first ``size`` True entries of ``mask``, in order, padded with -1:
+    ``jnp.nonzero(mask, size=size, fill_value=-1)[0]``, computed on the mask packed into words.
+
+    ``jnp.nonzero`` with a size is a cumulative sum over the whole mask plus a scatter; over a
+    list build's ~2 000 candidates per particle it was 3/4 of the build (BENCHMARKS.md, issue 16).
+    Here the mask is packed into 64-bit words (32-bit without ``jax_enable_x64``), each output
+    slot finds its word by comparing against the words' cumulative popcounts, and the bit within
+    the word by a binary search on popcounts of its halves: work per slot ~ log2(word_bits) plus
+    a compare per word, nothing proportional to the mask's length but the packing.
+    """
+    if word_bits is None:
+        word_bits = 64 if jax.config.jax_enable_x64 else 32
+    udt = {64: jnp.uint64, 32: jnp.uint32}[word_bits]
+    c = mask.shape[-1]
+    n_words = -(-c // word_bits)
+    bits = jnp.pad(mask, (0, n_words * word_bits - c)).reshape(n_words, word_bits).astype(udt)
+    words = jnp.sum(bits << jnp.arange(word_bits, dtype=udt), axis=1, dtype=udt)  # distinct bits: sum = or
+    per_word = jax.lax.population_count(words).astype(jnp.int32)
+    through = jnp.cumsum(per_word)  # set bits in words 0..q
+    j = jnp.arange(size, dtype=jnp.int32)
+    q = jnp.sum(through[None, :] <= j[:, None], axis=1, dtype=jnp.int32)  # word of the j-th set bit
+    qc = jnp.minimum(q, n_words - 1)
+    r = j - (through[qc] - per_word[qc])  # rank of that bit within its word
+    w = words[qc]
+    pos = jnp.zeros(size, jnp.int32)
+    half = word_bits // 2
+    while half:
+        low = jax.lax.population_count(w & udt((1 << half) - 1)).astype(jnp.int32)
+        up = r >= low
+        r = jnp.where(up, r - low, r)
+        w = jnp.where(up, w >> udt(half), w)
+        pos = pos + jnp.where(up, half, 0)
+        half //= 2
+    return jnp.where(q < n_words, qc * word_bits + pos, -1)
 
 
 def _cell_coords(space: Space, grid, x, origins, sizes):
@@ -287,7 +325,7 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
         near_w = w_ok & within([xi[a] - xw[a] for a in range(3)], hw)
         mask = mine & jnp.concatenate([near, near_w])
         count = jnp.sum(mask, dtype=jnp.int32)
-        (where,) = jnp.nonzero(mask, size=k_cap, fill_value=-1)
+        where = first_true(mask, k_cap)
         c = pos.shape[0]
         from_cells = order[pos[jnp.clip(where, 0, c - 1)]]
         from_wide = wid[jnp.clip(where - c, 0, w_cap - 1)]
@@ -295,17 +333,17 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
         return row.astype(jnp.int32), count, longest
 
     args = (jnp.arange(n, dtype=jnp.int32), *b.cell, h, narrow)
-    idx, count, longest = jax.lax.map(per_particle, args, batch_size=min(spec.batch_size, n))
+    idx, count, longest = map_in_blocks(per_particle, args, spec.batch_size)
 
     def wide_row(w):
         ww = jnp.maximum(w, 0)
         cut = 2.0 * jnp.maximum(h, h[ww]) * (1.0 + skin)
         r2 = _r2(space, [x[:, a] - x[ww, a] for a in range(3)])
         mask = (w >= 0) & active & (jnp.arange(n) != ww) & (r2 < cut * cut)
-        (where,) = jnp.nonzero(mask, size=k_cap, fill_value=-1)
+        where = first_true(mask, k_cap)
         return jnp.where(where < 0, ww, where).astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
 
-    rows_w, count_w = jax.lax.map(wide_row, wid, batch_size=min(64, w_cap))
+    rows_w, count_w = map_in_blocks(wide_row, wid, 64)
     at = jnp.where(w_ok, wid, n)  # padding entries scatter out of range (dropped)
     idx = idx.at[at].set(rows_w, mode="drop")
     count = count.at[at].set(count_w, mode="drop")

@@ -32,22 +32,21 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from jaxsph.sph.blocks import map_in_blocks
+
 PairFn = Callable[[dict, dict, Any], dict]
 
-# Particles per block of the pair loop, per backend.  On XLA:CPU smaller blocks keep more of a
-# block's gathered fields in cache (presumably why): one solid RHS of the seed case ran 1.9x (1e4) and 2.2x (2e4) faster in blocks of
-# 128 than of 1 024, yet the test suite took 1.8x as long with 128 and a cold 1e4 run 1.3x; the
-# tests hit hardest were compile-bound (BENCHMARKS.md, issue 16; the cause is not checked: perhaps
-# lax.map compiling its body again for the remainder when the block does not divide the particle
-# count).  1 024 stays until that is understood.  An
-# accelerator wants one block large enough to fill it.  Memory, not physics: results do not
-# depend on it.
-BATCH_SIZE = {"cpu": 1024, "gpu": 1 << 16, "tpu": 1 << 16}
+# Particles per block of the pair loop (at most; `blocks.map_in_blocks` makes the blocks equal), per
+# backend.  On XLA:CPU a block's gathered fields stay in cache when it is small: one solid RHS of the
+# seed case at 1e4 took 50 ms in blocks of 128 against 81 ms in blocks of 1 024 (BENCHMARKS.md,
+# issue 16).  An accelerator wants one block large enough to fill it.  Memory and speed, not physics:
+# results do not depend on it (bit-identical in that comparison).
+BATCH_SIZE = {"cpu": 128, "gpu": 1 << 16, "tpu": 1 << 16}
 
 
 def default_batch_size() -> int:
     """:data:`BATCH_SIZE` of the default JAX backend."""
-    return BATCH_SIZE.get(jax.default_backend(), 1024)
+    return BATCH_SIZE.get(jax.default_backend(), BATCH_SIZE["cpu"])
 
 
 def _masked_sum(c, mask):
@@ -62,7 +61,7 @@ def _forward(fn, idx, a, b, theta, batch_size):
         bj = {k: v[row] for k, v in b.items()}
         return _masked_sum(fn(ai, bj, theta), row != i)
 
-    return jax.lax.map(per_particle, (jnp.arange(n), idx, a), batch_size=min(batch_size, n))
+    return map_in_blocks(per_particle, (jnp.arange(n), idx, a), batch_size)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 5))
@@ -101,7 +100,7 @@ def _pair_sum_bwd(fn, batch_size, res, ct):
         (gb,) = vjp_n(ct_q)
         return ga, gb, gtheta
 
-    ga, gb, gtheta = jax.lax.map(per_particle, (jnp.arange(n), idx, a, b, ct), batch_size=min(batch_size, n))
+    ga, gb, gtheta = map_in_blocks(per_particle, (jnp.arange(n), idx, a, b, ct), batch_size)
     gtheta = jax.tree_util.tree_map(lambda g: jnp.sum(g, axis=0), gtheta)
     return None, ga, gb, gtheta
 
