@@ -285,6 +285,19 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
     found by a brute-force scan over all particles, and every other particle tests them
     directly, so the list is the same set of pairs as with cells sized for the largest ``h``.
     """
+    return _cell_list(spec, space, x, h, active, rows=True)
+
+
+@eqx.filter_jit
+def max_count(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Array, " n"],
+              active: Bool[Array, " n"]) -> Int[Array, ""]:
+    """The largest neighbour count of :func:`build`'s list, exact whatever ``spec.max_neighbors``
+    is: the same search without the rows, budgets or compaction, a smaller program to compile for
+    :func:`allocate`'s sizing (it compiled a whole trial build before)."""
+    return _cell_list(spec, space, x, h, active, rows=False)
+
+
+def _cell_list(spec: CellListSpec, space: Space, x, h, active, rows: bool):
     n = x.shape[0]
     skin = jnp.asarray(spec.skin_fraction, x.dtype)
     w_cap = min(spec.wide_capacity, n)
@@ -325,6 +338,8 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
         near_w = w_ok & within([xi[a] - xw[a] for a in range(3)], hw)
         mask = mine & jnp.concatenate([near, near_w])
         count = jnp.sum(mask, dtype=jnp.int32)
+        if not rows:
+            return count, longest
         where = first_true(mask, k_cap)
         c = pos.shape[0]
         from_cells = order[pos[jnp.clip(where, 0, c - 1)]]
@@ -333,18 +348,25 @@ def build(spec: CellListSpec, space: Space, x: Float[Array, "n 3"], h: Float[Arr
         return row.astype(jnp.int32), count, longest
 
     args = (jnp.arange(n, dtype=jnp.int32), *b.cell, h, narrow)
-    idx, count, longest = map_in_blocks(per_particle, args, spec.batch_size)
+    if rows:
+        idx, count, longest = map_in_blocks(per_particle, args, spec.batch_size)
+    else:
+        count, longest = map_in_blocks(per_particle, args, spec.batch_size)
 
     def wide_row(w):
         ww = jnp.maximum(w, 0)
         cut = 2.0 * jnp.maximum(h, h[ww]) * (1.0 + skin)
         r2 = _r2(space, [x[:, a] - x[ww, a] for a in range(3)])
         mask = (w >= 0) & active & (jnp.arange(n) != ww) & (r2 < cut * cut)
+        if not rows:
+            return jnp.sum(mask, dtype=jnp.int32)
         where = first_true(mask, k_cap)
         return jnp.where(where < 0, ww, where).astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
 
-    rows_w, count_w = map_in_blocks(wide_row, wid, 64)
     at = jnp.where(w_ok, wid, n)  # padding entries scatter out of range (dropped)
+    if not rows:
+        return jnp.max(count.at[at].set(map_in_blocks(wide_row, wid, 64), mode="drop"))
+    rows_w, count_w = map_in_blocks(wide_row, wid, 64)
     idx = idx.at[at].set(rows_w, mode="drop")
     count = count.at[at].set(count_w, mode="drop")
     max_count = jnp.max(count)
@@ -436,8 +458,8 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
              minimum: CellListSpec | None = None) -> tuple[CellListSpec, NeighborList]:
     """Choose capacities for the current particles and build the list (eager).
 
-    Measures the longest candidate range (:func:`longest_range`) and, with one trial build,
-    the largest neighbour count exactly, then sizes both with ``headroom``.
+    Measures the longest candidate range (:func:`longest_range`) and the largest neighbour
+    count (:func:`max_count`) exactly, then sizes both with ``headroom``.
     ``minimum`` (the spec that just overflowed) keeps capacities from shrinking,
     so a run's re-allocations converge instead of alternating (each one is a
     recompilation).
@@ -450,8 +472,8 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     spec = CellListSpec(grid, 1, 1, skin_fraction, batch_size, cells_per_cutoff)
     longest = int(longest_range(spec, space, x, h, active))
     spec = dataclasses.replace(spec, range_capacity=max(1, int(math.ceil(longest * headroom))))
-    nl = build(spec, space, x, h, active)
-    spec = dataclasses.replace(spec, max_neighbors=max(1, int(math.ceil(int(nl.max_count) * headroom))))
+    most = int(max_count(spec, space, x, h, active))
+    spec = dataclasses.replace(spec, max_neighbors=max(1, int(math.ceil(most * headroom))))
     if minimum is not None:
         spec = dataclasses.replace(spec, range_capacity=max(spec.range_capacity, minimum.range_capacity),
                                    max_neighbors=max(spec.max_neighbors, minimum.max_neighbors))
@@ -461,4 +483,5 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     return spec, nl
 
 
-__all__ = ["CellListSpec", "NeighborList", "build", "allocate", "longest_range", "staleness", "grid_shape"]
+__all__ = ["CellListSpec", "NeighborList", "build", "allocate", "longest_range", "max_count", "staleness",
+           "grid_shape"]

@@ -39,11 +39,6 @@ class SimulationError(RuntimeError):
 # Compiled, not dispatched op by op: eagerly, the first derivative evaluation of a 1e4-particle solid
 # took 0.8 s (10 s on its first call) against 0.1 s compiled, once per output segment of a run.
 @eqx.filter_jit
-def _fresh_list(spec: CellListSpec, model: Model, state: ParticleState):
-    return neighbors.build(spec, model.space, state.x, state.h, state.active)
-
-
-@eqx.filter_jit
 def _first_carry(model: Model, stepper: Stepper, state: ParticleState, nlist):
     return stepper.init(model, state, nlist)
 
@@ -69,7 +64,8 @@ def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float,
         raise ValueError(f"output times must lie in [{t0}, {t_end}], got {outs[0]} .. {outs[-1]}")
     nlist = None
     if spec is not None:
-        nlist = _fresh_list(spec, model, state)
+        # neighbors.build is compiled on its own (the program allocate compiled for this spec)
+        nlist = neighbors.build(spec, model.space, state.x, state.h, state.active)
     if nlist is None or bool(nlist.overflow):
         spec, nlist = neighbors.allocate(model.space, state.x, state.h, state.active, skin_fraction=skin,
                                          batch_size=model.batch_size, minimum=spec)
