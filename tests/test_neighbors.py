@@ -125,6 +125,10 @@ def test_overflow_is_reported_never_silent():
     assert int(nl2.max_count) == int(nl.max_count)  # the true count is still measured
     narrow = neighbors.CellListSpec(spec.grid, max(1, spec.range_capacity // 3), spec.max_neighbors)
     assert bool(neighbors.build(narrow, Space(), x, h, act).overflow)
+    # allocate's count-only search gives the same largest count whatever max_neighbors is
+    for k in (1, small.max_neighbors, spec.max_neighbors):
+        one = neighbors.CellListSpec(spec.grid, spec.range_capacity, k, spec.skin_fraction)
+        assert int(neighbors.max_count(one, Space(), x, h, act)) == int(nl.max_count)
 
 
 def test_staleness_bound_is_exact():
