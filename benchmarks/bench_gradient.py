@@ -23,7 +23,6 @@ Prints particle-updates per second (particles x steps / s) and peak RSS.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import resource
@@ -95,7 +94,7 @@ def main(argv=None):
           f"{n * steps / t_f:.3g} / {n * steps / t_g:.3g} particle-updates/s", flush=True)
     # the alternatives: one checkpoint level (no chunk recomputation, memory linear in steps), and the
     # smoothed-gradient estimator (2n + 1 forward runs, no reverse pass; n = 2 directions here)
-    e1 = dataclasses.replace(exp, chunk=steps)
+    e1 = exp.with_steps(steps, steps)
     t_g1 = _best(vg, start, e1)
     m_g1 = _temp_mb(jax.jit(jax.value_and_grad(loss)), start, e1)
     sm = eqx.filter_jit(lambda th, e, key: estimators.value_and_grad(lambda t: (loss(t, e), None), 0.2, 2)(th, key)[:2])
