@@ -3,7 +3,7 @@
 ``jax.lax.map(f, xs, batch_size=B)`` vmaps ``f`` over blocks of ``B`` inside a scan and, when ``B``
 does not divide the length, calls a second vmap on the remainder: the body is traced and compiled
 twice.  For the pair loop and the list build that second copy is most of a small job's compile time
-(a block of 128 doubled the default test suite's time, BENCHMARKS.md issue 16).  :func:`map_in_blocks`
+(blocks of 128 made the default test suite 1.8x slower, BENCHMARKS.md issue 16).  :func:`map_in_blocks`
 instead splits ``n`` rows into ``ceil(n / B)`` blocks of equal size ``<= B`` and pads the last one with
 copies of the last row (fewer than one row per block), so there is one body and no remainder; the
 padded results are dropped.  Because padded rows are copies of a real row, ``f`` is never called on

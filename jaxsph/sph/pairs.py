@@ -8,7 +8,8 @@ where ``a`` and ``b`` are dicts of per-particle 1-D arrays (structure of
 arrays: separate x, y, z components gather faster than rows of 3 on XLA:CPU)
 and ``fn`` broadcasts: it is called with scalars for the ``i`` side and
 ``(K,)`` arrays for the neighbour side.  The loop runs as ``lax.map`` over
-batches of particles (gather, compute, reduce over K), the layout that was
+equal blocks of particles (:func:`jaxsph.sph.blocks.map_in_blocks`: gather, compute, reduce
+over K), the layout that was
 fastest on this kind of machine (a prototype comparison on XLA:CPU, N = 1e5, float32: 1.0e6
 particle-updates/s, against <= 9e5 for ``lax.scan`` over the slots and 5e5 for ``segment_sum``).
 
