@@ -339,7 +339,7 @@ def _cell_list(spec: CellListSpec, space: Space, x, h, active, rows: bool):
         mask = mine & jnp.concatenate([near, near_w])
         count = jnp.sum(mask, dtype=jnp.int32)
         if not rows:
-            return count, longest
+            return None, count, longest
         where = first_true(mask, k_cap)
         c = pos.shape[0]
         from_cells = order[pos[jnp.clip(where, 0, c - 1)]]
@@ -348,10 +348,7 @@ def _cell_list(spec: CellListSpec, space: Space, x, h, active, rows: bool):
         return row.astype(jnp.int32), count, longest
 
     args = (jnp.arange(n, dtype=jnp.int32), *b.cell, h, narrow)
-    if rows:
-        idx, count, longest = map_in_blocks(per_particle, args, spec.batch_size)
-    else:
-        count, longest = map_in_blocks(per_particle, args, spec.batch_size)
+    idx, count, longest = map_in_blocks(per_particle, args, spec.batch_size)  # idx None without rows
 
     def wide_row(w):
         ww = jnp.maximum(w, 0)
@@ -359,17 +356,17 @@ def _cell_list(spec: CellListSpec, space: Space, x, h, active, rows: bool):
         r2 = _r2(space, [x[:, a] - x[ww, a] for a in range(3)])
         mask = (w >= 0) & active & (jnp.arange(n) != ww) & (r2 < cut * cut)
         if not rows:
-            return jnp.sum(mask, dtype=jnp.int32)
+            return None, jnp.sum(mask, dtype=jnp.int32)
         where = first_true(mask, k_cap)
         return jnp.where(where < 0, ww, where).astype(jnp.int32), jnp.sum(mask, dtype=jnp.int32)
 
-    at = jnp.where(w_ok, wid, n)  # padding entries scatter out of range (dropped)
-    if not rows:
-        return jnp.max(count.at[at].set(map_in_blocks(wide_row, wid, 64), mode="drop"))
     rows_w, count_w = map_in_blocks(wide_row, wid, 64)
-    idx = idx.at[at].set(rows_w, mode="drop")
+    at = jnp.where(w_ok, wid, n)  # padding entries scatter out of range (dropped)
     count = count.at[at].set(count_w, mode="drop")
     max_count = jnp.max(count)
+    if not rows:
+        return max_count
+    idx = idx.at[at].set(rows_w, mode="drop")
     max_range = jnp.max(jnp.where(narrow, longest, 0))
     overflow = b.too_fine | (max_range > lr) | (max_count > k_cap)
     budget = _isolated_budget(space, x, h, active, count, skin, spec.isolated_capacity)
