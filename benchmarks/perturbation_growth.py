@@ -2,7 +2,7 @@
 
     python benchmarks/perturbation_growth.py [--particles 500] [--horizons 0.05 0.1 0.15 0.2 0.25]
         [--widths 0.1 0.3] [--deltas 1e-9 1e-6] [--param shear_modulus] [--seeds 1 2 3 4] [--truncate 5 10]
-        [--plot OUT.png] [--json OUT.json]
+        [--set physics.flaw_count_exponent=0.3333] [--plot OUT.png] [--json OUT.json]
 
 The seed impact (``jaxsph preset seed-1km`` at N target particles, float64) as the differentiable
 experiment (``jaxsph.fit.experiment``) is run to each horizon T at the parameter p and at
@@ -24,6 +24,8 @@ of the smoothed flaw activation (``fracture.GradyKipp.width``; 0.1 is the experi
 ``--seeds`` adds, per flaw realisation, the reverse-mode derivative of the mean damage at the last
 horizon beside its central difference with the largest delta (the trend's slope); ``--truncate K``
 the same derivative with the tangent cut every K accepted steps (``FixedSteps.truncate``).
+``--set SECTION.KEY=VALUE`` (repeatable) changes the preset's config, e.g. the crack-growth law
+(``physics.damage_rate``, ``physics.flaw_count_exponent``), to compare model variants.
 """
 
 from __future__ import annotations
@@ -44,6 +46,21 @@ def _mean_d(s):
     return jnp.sum(w * s.D) / jnp.sum(w)
 
 
+def _override(item: str):
+    """``SECTION.KEY=VALUE`` -> (section, key, value); VALUE is read as TOML, else as a bare string."""
+    import tomllib
+
+    name, sep, text = item.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not key:
+        raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. physics.flaw_count_exponent=0.3333")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return section, key, value
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--particles", type=int, default=500)
@@ -57,6 +74,8 @@ def main(argv=None):
     ap.add_argument("--truncate", type=int, nargs="*", default=[],
                     help="with --seeds: also the reverse-mode derivative with the tangent cut every K steps "
                          "(FixedSteps.truncate), for each K")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a key of the preset's config (a TOML value; repeatable)")
     ap.add_argument("--plot", help="write S_D against the horizon to this PNG")
     ap.add_argument("--json", help="write the rows to this file")
     args = ap.parse_args(argv)
@@ -74,8 +93,17 @@ def main(argv=None):
         raise SystemExit("--horizons: positive and increasing (s)")
     if any(not d > 0 for d in args.deltas):
         raise SystemExit("--deltas: each > 0")
-    raw = config.preset("seed-1km", args.particles)
-    cfg = config.loads(config.to_text(raw))
+    overrides = [_override(item) for item in args.set]
+
+    def preset(seed=None):
+        raw = config.preset("seed-1km", args.particles)
+        for section, key, value in overrides:
+            raw.setdefault(section, {})[key] = value
+        if seed is not None:
+            raw["run"]["seed"] = int(seed)
+        return config.loads(config.to_text(raw))
+
+    cfg = preset()
     run = eqx.filter_jit(Experiment.run)
     rows = []
     work, wall = 0, 0.0  # particle-steps run and their wall time (compilation included)
@@ -111,9 +139,7 @@ def main(argv=None):
         print(f"\nd<D>/d ln {args.param} at T = {args.horizons[-1]:g} s, width {args.widths[0]:g}, per flaw seed "
               f"(reverse mode; central difference with delta = {max(args.deltas):g}):", flush=True)
     for seed in args.seeds:
-        raw_k = config.preset("seed-1km", args.particles)
-        raw_k["run"]["seed"] = int(seed)
-        exp = make_experiment(config.loads(config.to_text(raw_k)), end_time=args.horizons[-1], width=args.widths[0])
+        exp = make_experiment(preset(seed), end_time=args.horizons[-1], width=args.widths[0])
         p0 = exp.defaults[args.param]
 
         def mean_d(ln_p, exp=exp):
@@ -149,7 +175,7 @@ def main(argv=None):
           f"particle-steps/s; peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"particles": args.particles, "param": args.param, "rows": rows}, f, indent=2)
+            json.dump({"particles": args.particles, "param": args.param, "set": args.set, "rows": rows}, f, indent=2)
     if args.plot:
         from jaxsph.plotting import pyplot, save_figure
 
@@ -161,7 +187,7 @@ def main(argv=None):
                 ax.semilogy([r["T"] for r in rw], [r[f"S_D({delta:g})"] for r in rw], ls, marker="o",
                             label=f"width {w}, delta {delta:g}")
         ax.set(xlabel="horizon T [s]", ylabel=f"rms dD / d ln {args.param}",
-               title=f"seed impact, {exp.state.n} particles: growth of a perturbation")
+               title=f"seed impact, {exp.state.n} particles: growth of a perturbation" + "".join(f", {s}" for s in args.set))
         ax.legend(fontsize=8)
         save_figure(fig, args.plot)
 

@@ -307,3 +307,28 @@ def test_signal_speed_loses_the_shear_modulus_with_damage():
         mats, st, nl = _basalt_ball(D)
         _, aux = Solid(mats).rhs(st, nl)
         np.testing.assert_allclose(np.asarray(aux["c"]), expect, rtol=1e-9)
+
+
+def test_the_crack_growth_law_is_chosen_in_the_config_for_every_conventions():
+    from jaxsph.impact import config
+    from jaxsph.impact import model as impact_model
+
+    mats_of = lambda raw: impact_model.materials_of(config.validate(raw))
+    law = {}
+    for conv in ("benz_asphaug", "opensph", "miluphcuda"):
+        for extra in ({}, {"flaw_count_exponent": 0.5}, {"damage_rate": "continuum"}):
+            raw = config.preset("seed-1km", particles=200)
+            raw.setdefault("physics", {}).update(conventions=conv, **extra)
+            frac = impact_model.model_of(config.validate(raw), mats_of(raw), 1.0).fracture
+            law[conv, tuple(extra.items())] = (frac.rate, frac.count_exponent)
+    # "auto": each code's own exponent; an explicit one wins over the conventions
+    assert law["benz_asphaug", ()] == ("flaws", 1.0) and law["miluphcuda", ()] == ("flaws", 1.0)
+    assert law["opensph", ()] == ("flaws", pytest.approx(1.0 / 3.0))
+    for conv in ("benz_asphaug", "opensph", "miluphcuda"):
+        assert law[conv, (("flaw_count_exponent", 0.5),)] == ("flaws", 0.5)
+        assert law[conv, (("damage_rate", "continuum"),)][0] == "continuum"
+    raw = config.preset("seed-1km", particles=200)
+    for key, bad in (("flaw_count_exponent", 0.0), ("flaw_count_exponent", "fast"), ("damage_rate", "ba95")):
+        raw["physics"] = {key: bad}
+        with pytest.raises(config.ConfigError, match=f"physics.{key}"):
+            config.validate(raw)

@@ -91,6 +91,13 @@ PHYSICS = {
     "conductivity_signal": Key("pressure", "", "conductivity signal speed: \"pressure\" sqrt(|dP|/rho) (Price "
                                "2008) or \"velocity\" |v_ij . r_ij| (Wadsley et al. 2008, for self-gravity)",
                                choice("pressure", "velocity")),
+    "damage_rate": Key("flaws", "", "crack growth of d = D^(1/3): \"flaws\" (Benz & Asphaug 1995, dd/dt = n_act^p "
+                       "c_g / R_s with n_act the particle's active flaws) or \"continuum\" (the seed's Grady-Kipp "
+                       "rate from the Weibull density, once the weakest flaw is active); every conventions",
+                       choice("flaws", "continuum")),
+    "flaw_count_exponent": Key(AUTO, "", "p of the \"flaws\" rate: 1 (Benz & Asphaug, miluphcuda), 1/3 (OpenSPH); "
+                               "\"auto\" = the conventions' own (1/3 for \"opensph\", else 1)", auto_or_positive,
+                               (str, int, float)),
     "viscosity_switch": Key("none", "", "\"balsara\": Balsara (1995)'s factor |div v|/(|div v| + |curl v|) on the "
                             "viscosity (one extra pair pass per RHS); \"none\"", choice("none", "balsara")),
 }

@@ -22,6 +22,7 @@ from jaxsph.impact.scenario import Body, Impact
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet, material
 from jaxsph.post import energetics
+from jaxsph.schema import AUTO
 from jaxsph.solids.solid import Solid
 from jaxsph.state import ParticleState
 from jaxsph.sph.integrate import Stepper, make_stepper
@@ -76,7 +77,13 @@ def model_of(cfg: Config, materials: MaterialSet, h0_max: float) -> Solid:
         kw.update(viscosity=MonaghanViscosity(alpha=ph.av_alpha, beta=ph.av_beta), smoothing=ph.smoothing,
                   timestep=TimeStepCriteria(courant=ph.courant, acceleration=lim(ph.acceleration_limit),
                                             damage=lim(ph.damage_limit), stress=lim(ph.stress_limit)))
-    return Solid.compatible(ph.conventions, materials, **kw)
+    model = Solid.compatible(ph.conventions, materials, **kw)
+    if model.fracture is not None:
+        growth = {"rate": ph.damage_rate}
+        if ph.flaw_count_exponent != AUTO:
+            growth["count_exponent"] = float(ph.flaw_count_exponent)
+        model = dataclasses.replace(model, fracture=dataclasses.replace(model.fracture, **growth))
+    return model
 
 
 def stepper_of(cfg: Config) -> Stepper:
