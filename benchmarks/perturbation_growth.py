@@ -2,6 +2,7 @@
 
     python benchmarks/perturbation_growth.py [--particles 500] [--horizons 0.05 0.1 0.15 0.2 0.25]
         [--widths 0.1 0.3] [--deltas 1e-9 1e-6] [--param shear_modulus] [--seeds 1 2 3 4] [--truncate 5 10]
+        [--windows 0.01 0.05]
         [--set physics.flaw_count_exponent=0.3333] [--plot OUT.png] [--json OUT.json]
 
 The seed impact (``jaxsph preset seed-1km`` at N target particles, float64) as the differentiable
@@ -23,7 +24,8 @@ delta): the loss there is a ripple at the delta scale.  ``--widths`` sets the re
 of the smoothed flaw activation (``fracture.GradyKipp.width``; 0.1 is the experiment's default).
 ``--seeds`` adds, per flaw realisation, the reverse-mode derivative of the mean damage at the last
 horizon beside its central difference with the largest delta (the trend's slope); ``--truncate K``
-the same derivative with the tangent cut every K accepted steps (``FixedSteps.truncate``).
+the same derivative with the tangent cut every K accepted steps (``FixedSteps.truncate``), ``--windows W``
+with the tangent of the last W seconds only (``FixedSteps.window``).
 ``--set SECTION.KEY=VALUE`` (repeatable) changes the preset's config, e.g. the crack-growth law
 (``physics.damage_rate``, ``physics.flaw_count_exponent``), to compare model variants.
 """
@@ -74,6 +76,9 @@ def main(argv=None):
     ap.add_argument("--truncate", type=int, nargs="*", default=[],
                     help="with --seeds: also the reverse-mode derivative with the tangent cut every K steps "
                          "(FixedSteps.truncate), for each K")
+    ap.add_argument("--windows", type=float, nargs="*", default=[],
+                    help="with --seeds: also the reverse-mode derivative through the last W seconds only "
+                         "(FixedSteps.window), for each W [s]")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a key of the preset's config (a TOML value; repeatable)")
     ap.add_argument("--plot", help="write S_D against the horizon to this PNG")
@@ -91,6 +96,8 @@ def main(argv=None):
     check_names([args.param])
     if sorted(args.horizons) != list(args.horizons) or args.horizons[0] <= 0:
         raise SystemExit("--horizons: positive and increasing (s)")
+    if any(not w > 0 for w in args.windows):
+        raise SystemExit("--windows: each > 0 (s)")
     if any(not d > 0 for d in args.deltas):
         raise SystemExit("--deltas: each > 0")
     overrides = [_override(item) for item in args.set]
@@ -154,14 +161,16 @@ def main(argv=None):
         cd = (f(jnp.log(jnp.asarray(p0)) + dl) - f(jnp.log(jnp.asarray(p0)) - dl)) / (2 * dl)
         row = {"seed": int(seed), "mean_D": float(val), "reverse": float(grad), f"central({dl:g})": float(cd),
                "reverse_wall_s": t_rev}
-        for K in args.truncate:
-            exp_k = dataclasses.replace(exp, policy=dataclasses.replace(exp.policy, truncate=int(K)))
+        cuts = [(f"truncated({K})", f"cut every {K} steps", {"truncate": int(K)}) for K in args.truncate]
+        cuts += [(f"window({W:g})", f"last {W:g} s only", {"window": float(W)}) for W in args.windows]
+        for name, _, policy in cuts:
+            exp_k = dataclasses.replace(exp, policy=dataclasses.replace(exp.policy, **policy))
             _, g_k = eqx.filter_jit(jax.value_and_grad(lambda lp, e=exp_k: mean_d(lp, e)))(jnp.log(jnp.asarray(p0)))
-            row[f"truncated({K})"] = float(g_k)
+            row[name] = float(g_k)
         rows.append(row)
         print(f"  seed {seed}: <D> = {float(val):.4f}, reverse mode {float(grad):.4g}, central difference "
               f"{float(cd):.4g} ({t_rev:.0f} s for the gradient, compilation included)"
-              + "".join(f"; cut every {K} steps {row[f'truncated({K})']:.4g}" for K in args.truncate), flush=True)
+              + "".join(f"; {text} {row[name]:.4g}" for name, text, _ in cuts), flush=True)
     print("\nfinite-time growth rate of S_D with the smallest delta [1/s] (between consecutive horizons):")
     key = f"S_D({min(args.deltas):g})"
     for w in args.widths:

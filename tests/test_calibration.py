@@ -50,6 +50,13 @@ def text(iterations=3, lr=0.05, bounds="lower = 2.0\nupper = 20.0"):
     (text().replace("truth = { weibull_m = 9.0 }", "truth = { weibull_m = -1.0 }"),
      r"calibration.reference.truth.weibull_m = -1.0: must be a finite number > 0"),
     (text().replace("damage = 1.0\nspeeds = 1.0\nsfd = 1.0", "damage = 0.0\nspeeds = 0\nsfd = 0"), "every weight is 0"),
+    (text().replace("iterations = 3", "iterations = 3\ngradient = \"smoothed\"\ncheck_every = 2"),
+     r"calibration.check_every: not used with gradient = \"smoothed\""),
+    (text().replace("iterations = 3", "iterations = 3\ngradient = \"autodiff\"\ncheck_every = 0\nsigma = 0.1"),
+     r"calibration.sigma: not used with gradient = \"autodiff\" and check_every = 0"),
+    (text().replace("iterations = 3", "iterations = 3\ncheck_tolerance = 0.0"), r"calibration.check_tolerance = 0.0"),
+    (text().replace("iterations = 3", "iterations = 3\ncheck_every = -1"), r"calibration.check_every = -1"),
+    (text().replace("iterations = 3", "iterations = 3\ngradient = \"hybrid\""), r"calibration.gradient = 'hybrid'"),
 ])
 def test_config_errors_name_the_key(bad, match):
     with pytest.raises(ConfigError, match=match):
@@ -181,3 +188,24 @@ def test_one_iteration_at_60_particles_writes_every_output(tmp_path):
     with open(out / "trajectory.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == 1
     assert "iter    0" in (out / "calibrate.log").read_text()
+
+
+# slow: ~60 s on 2 cores (the reference, reverse mode, the check's two runs and two smoothed gradients)
+@pytest.mark.slow
+def test_auto_gradient_falls_back_to_smoothed_past_the_chaotic_horizon(tmp_path):
+    """At 0.25 s the damage dynamics of the seed impact are chaotic (BENCHMARKS.md, issue 17): reverse
+    mode's dL/d ln m is ~1e7 where the loss changes by O(1) over +-20 %.  The default estimator's check
+    at iteration 0 must see that, say so, and take the smoothed estimate from then on."""
+    t = text(iterations=2).replace("end_time = 0.2", "end_time = 0.25")
+    out = tmp_path / "auto"
+    res = calibrate.calibrate(calibrate.loads(t), t, str(out), progress=False)
+    with open(out / "trajectory.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["estimator"] for r in rows] == ["smoothed", "smoothed"]
+    assert float(rows[0]["check_disagreement"]) > 0.9  # measured: 1 - 5e-8
+    assert abs(float(rows[0]["check_reverse"])) > 1e3 * abs(float(rows[0]["check_central"]))
+    assert np.isnan(float(rows[1]["check_disagreement"]))  # no check once smoothed
+    log = (out / "calibrate.log").read_text()
+    assert "iteration 0: the gradient check disagrees" in log and "falling back to the smoothed" in log
+    assert rows[1]["loss"] < rows[0]["loss"]  # the smoothed step goes downhill (towards m = 9)
+    assert res["params"]["weibull_m"] > 7.0

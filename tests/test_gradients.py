@@ -74,6 +74,23 @@ def test_gradient_wrt_eos_parameter_and_initial_velocity(setup):
     assert float(jnp.sum(g_v * direction)) == pytest.approx(float(fd_v), rel=1e-4)
 
 
+def _gas_energy(st, policy, t_end):
+    """(gamma, v0) -> (kinetic energy after ``policy``'s steps of a periodic gas box, the end time):
+    the small model behind the tangent-cut tests."""
+    space = periodic_box((0, 0, 0), (1, 1, 1))
+    spec, nl = neighbors.allocate(space, st.x, st.h, st.active, skin_fraction=0.3)
+    pc = PredictorCorrector()
+
+    def energy(gamma, v0):
+        model = Hydro(MaterialSet((Material("gas", IdealGas(gamma=gamma), 1.0),)), space=space,
+                      timestep=TimeStepCriteria(dt_max=1e-3))
+        s0 = dataclasses.replace(st, v=v0)
+        s, _, _, status = policy.advance(model, pc, spec, s0, nl, pc.init(model, s0, nl), 0.0, t_end, 0)
+        return 0.5 * jnp.sum(s.m * jnp.sum(s.v**2, axis=1)), status.t
+
+    return energy
+
+
 @pytest.mark.slow  # two reverse-mode compilations (~45 s): the default run stays under 15 minutes
 def test_truncated_tangent_cuts_the_dependence_on_earlier_steps_and_keeps_the_values(setup):
     """FixedSteps.truncate = K (issue 17): the forward run is unchanged; the gradient with respect
@@ -81,23 +98,13 @@ def test_truncated_tangent_cuts_the_dependence_on_earlier_steps_and_keeps_the_va
     parameter acting at every step keeps a finite, different gradient (its influence over the
     last window)."""
     st, _ = setup
-    space = periodic_box((0, 0, 0), (1, 1, 1))
-    spec, nl = neighbors.allocate(space, st.x, st.h, st.active, skin_fraction=0.3)
     n = 12
-    pc = PredictorCorrector()
-
-    def energy(gamma, v0, truncate):
-        model = Hydro(MaterialSet((Material("gas", IdealGas(gamma=gamma), 1.0),)), space=space,
-                      timestep=TimeStepCriteria(dt_max=1e-3))
-        s0 = dataclasses.replace(st, v=v0)
-        s, _, _, _ = FixedSteps(n_steps=n, truncate=truncate).advance(
-            model, pc, spec, s0, nl, pc.init(model, s0, nl), 0.0, jnp.inf, 0)
-        return 0.5 * jnp.sum(s.m * jnp.sum(s.v**2, axis=1))
-
     grads = {}
     for K in (None, 5):
-        f = jax.jit(jax.value_and_grad(lambda g, v, K=K: energy(g, v, K), argnums=(0, 1)))
-        grads[K] = f(1.5, st.v)
+        f = jax.jit(jax.value_and_grad(_gas_energy(st, FixedSteps(n_steps=n, truncate=K), jnp.inf), argnums=(0, 1),
+                                       has_aux=True))
+        (e, _), g = f(1.5, st.v)
+        grads[K] = e, g
     (e0, (dg0, dv0)), (e5, (dg5, dv5)) = grads[None], grads[5]
     assert float(e5) == float(e0)
     assert float(jnp.max(jnp.abs(dv5))) == 0.0
@@ -105,3 +112,25 @@ def test_truncated_tangent_cuts_the_dependence_on_earlier_steps_and_keeps_the_va
     assert np.isfinite(float(dg5)) and float(dg5) != 0.0 and float(dg5) != float(dg0)
     with pytest.raises(ValueError, match="truncate"):
         FixedSteps(n_steps=n, truncate=0)
+
+
+@pytest.mark.slow  # three reverse-mode compilations (~60 s)
+def test_windowed_tangent_sees_only_the_last_window(setup):
+    """FixedSteps.window = W (issue 17): values unchanged; no gradient reaches the initial velocities
+    through a cut; a window longer than the run is no cut at all (bit-identical gradients)."""
+    st, _ = setup
+    n, t_end = 12, 0.01
+    out = {W: jax.jit(jax.value_and_grad(_gas_energy(st, FixedSteps(n_steps=n, window=W), t_end), argnums=(0, 1),
+                                         has_aux=True))(1.5, st.v)
+           for W in (None, 0.004, 1.0)}
+    (e0, t0), (dg0, dv0) = out[None]
+    (e4, t4), (dg4, dv4) = out[0.004]
+    (e1, _), (dg1, dv1) = out[1.0]
+    assert float(t0) == pytest.approx(t_end, rel=1e-12)  # the run reaches the end, so the window lies inside
+    assert float(e4) == float(e0) == float(e1) and float(t4) == float(t0)
+    assert float(jnp.max(jnp.abs(dv4))) == 0.0 and float(jnp.max(jnp.abs(dv0))) > 0.0
+    assert np.isfinite(float(dg4)) and float(dg4) != 0.0 and float(dg4) != float(dg0)
+    assert float(dg1) == float(dg0) and bool(jnp.all(dv1 == dv0))
+    for bad in (0.0, -1.0, "0.1"):
+        with pytest.raises(ValueError, match="window"):
+            FixedSteps(n_steps=n, window=bad)

@@ -53,6 +53,30 @@ def test_smoothed_gradient_sees_the_trend_under_a_ripple():
         np.testing.assert_allclose(g, 2 * th, atol=1.42e-2)
 
 
+def test_gradient_check_agrees_on_a_bowl_and_flags_a_ripple():
+    # the bowl is quadratic: the central difference equals g.u to round-off.  Under the ripple reverse
+    # mode's g is the ripple's slope (here (2.5, 7.2) against the bowl's (0.93, -0.35)) and the difference
+    # sees the bowl's: one random direction flags it unless u happens to be nearly orthogonal to the
+    # ripple's slope, so a single check can miss (one of these eight keys does: 0.36) and the fit
+    # repeats it every check_every iterations
+    bowl = lambda th: (jnp.sum(th**2) + 0.3 * th[0] * th[1], None)
+    rough = lambda th: (bowl(th)[0] + 1e-3 * jnp.sum(jnp.sin(1e4 * th)), None)
+    th = jnp.asarray([0.5, -0.25])
+    flagged = 0
+    for seed in range(8):
+        key = jax.random.key(seed)
+        g = jax.grad(lambda t: bowl(t)[0])(th)
+        ad, fd, (vals, _) = estimators.directional_check(bowl, 0.2)(th, g, key)
+        assert vals.shape == (2,) and estimators.disagreement(float(ad), float(fd)) < 1e-12
+        g = jax.grad(lambda t: rough(t)[0])(th)
+        ad, fd, _ = estimators.directional_check(rough, 0.2)(th, g, key)
+        flagged += estimators.disagreement(float(ad), float(fd)) > 0.5
+    assert flagged >= 7
+    assert estimators.disagreement(0.0, 0.0) == 0.0 and estimators.disagreement(1.0, -1.0) == 2.0
+    with pytest.raises(ValueError, match="sigma"):
+        estimators.directional_check(bowl, -0.1)
+
+
 def test_bad_estimator_input():
     with pytest.raises(ValueError, match="sigma"):
         estimators.value_and_grad(lambda t: (t.sum(), None), 0.0, 1)
@@ -131,7 +155,10 @@ observable = "largest_intact"
      "calibration.reference.truth: belongs to kind = \"twin\""),
     (("kind = \"law\"", "kind = \"twin\"\ntruth = { weibull_k = 1e35 }"),
      "calibration.reference.law: belongs to kind = \"law\""),
-    (("gradient = \"smoothed\"", "gradient = \"autodiff\""), "calibration.sigma: only used with gradient"),
+    (("gradient = \"smoothed\"", "gradient = \"autodiff\"\ncheck_every = 0"),
+     "calibration.sigma: not used with gradient = \"autodiff\" and check_every = 0"),
+    (("gradient = \"smoothed\"", "gradient = \"smoothed\"\ncheck_tolerance = 0.3"),
+     "calibration.check_tolerance: not used with gradient = \"smoothed\""),
 ])
 def test_law_config_errors_name_the_key(edit, match):
     with pytest.raises(ConfigError, match=match):

@@ -24,10 +24,16 @@ mean squared misfit over the members, the ensemble is written to
 ``DIR/law_reference.csv`` and ``result.json`` lists the fitted values beside
 the material library's published ones.
 
-Gradients: ``autodiff`` (reverse mode through the run) or ``smoothed``
+Gradients: ``autodiff`` (reverse mode through the run), ``smoothed``
 (``estimators``: the gradient of the loss averaged over a ball, from 2n + 1 runs),
 for horizons past the onset of chaos in the damage dynamics, where reverse
-mode is exact for the realised trajectory and useless for the trend.
+mode is exact for the realised trajectory and useless for the trend, or
+``auto`` (the default): reverse mode, checked every ``check_every``
+iterations against a central difference of step ``sigma`` along one random
+direction (2 runs, ``estimators.directional_check``); at the first
+disagreement beyond ``check_tolerance`` a warning names the iteration and the
+fit goes on with ``smoothed`` (with ``autodiff``, or with lbfgs, the check
+only warns).  The trajectory records the estimator and each check.
 
 Outputs in DIR: ``config.toml``, ``reference.csv``, ``trajectory.csv`` (one row
 per iteration: loss, each term, each parameter, gradient norm, wall time),
@@ -79,15 +85,24 @@ CALIBRATION = {
     "checkpoint_every": Key(1, "", "iterations between checkpoints", int_at_least(1), (int,)),
     "step_margin": Key(1.5, "", "step capacity of the scan over the steps an adaptive run needs at the config's, "
                        "the start and the truth values (stiffer materials need more steps)", positive, NUM),
-    "gradient": Key("autodiff", "", "\"autodiff\" (reverse mode through the run) or \"smoothed\" (the gradient "
-                    "of the loss averaged over a ball of radius sigma sqrt(d), d parameters, from 2n + 1 runs, "
+    "gradient": Key("auto", "", "\"autodiff\" (reverse mode through the run), \"smoothed\" (the gradient of the "
+                    "loss averaged over a ball of radius sigma sqrt(d), d parameters, from 2n + 1 runs, "
                     "jaxsph.fit.estimators: for horizons where the damage dynamics are chaotic and reverse mode "
-                    "returns noise)", choice("autodiff", "smoothed")),
-    "sigma": Key(0.2, "theta", "smoothed: perturbation scale sigma in the optimisation variables (ln p for "
+                    "returns noise) or \"auto\" (reverse mode while the gradient check agrees with it, then "
+                    "smoothed for the rest of the fit; with lbfgs the check only warns)",
+                    choice("auto", "autodiff", "smoothed")),
+    "check_every": Key(5, "", "autodiff/auto: a gradient check every this many iterations (and at the first): the "
+                       "directional derivative along one random direction by reverse mode against the central "
+                       "difference of step sigma (2 runs); 0 = never", int_at_least(0), (int,)),
+    "check_tolerance": Key(0.5, "", "autodiff/auto: the check disagrees when |g.u - dL/du| > tolerance x "
+                           "max(|g.u|, |dL/du|)", positive, NUM),
+    "sigma": Key(0.2, "theta", "smoothed and the gradient check: perturbation scale sigma in the optimisation variables (ln p for "
                      "log parameters: 0.2 = +-20 %)", positive, NUM),
-    "directions": Key(0, "", "smoothed: antithetic directions n per gradient (0 = one per parameter)",
+    "directions": Key(0, "", "smoothed (and auto once it falls back): antithetic directions n per gradient (0 = "
+                      "one per parameter)",
                       int_at_least(0), (int,)),
-    "seed": Key(0, "", "smoothed: jax.random seed of the directions (iteration i uses fold_in(seed, i))", None,
+    "seed": Key(0, "", "jax.random seed of the smoothed estimator's and the gradient check's directions "
+                "(iteration i uses fold_in(seed, i))", None,
                 (int,)),
 }
 PARAMETER = {
@@ -177,11 +192,15 @@ def loads(text: str, base_dir: str = ".") -> Calibration:
         if (lo is not None and x0 < lo) or (hi is not None and x0 > hi):
             raise ConfigError(f"{where}: the bounds [{lo}, {hi}] exclude start = {x0!r}")
         cfg["parameters"][name] = p
-    if cfg["gradient"] == "autodiff":
-        unused = sorted(k for k in ("sigma", "directions", "seed") if k in raw)
+    if cfg["gradient"] == "autodiff" and cfg["check_every"] == 0:
+        unused = sorted(k for k in ("sigma", "directions", "seed", "check_tolerance") if k in raw)
         if unused:
-            raise ConfigError(f"calibration.{unused[0]}: only used with gradient = \"smoothed\" (gradient is "
-                              f"\"autodiff\")")
+            raise ConfigError(f"calibration.{unused[0]}: not used with gradient = \"autodiff\" and check_every = 0")
+    if cfg["gradient"] == "smoothed":
+        unused = sorted(k for k in ("check_every", "check_tolerance") if k in raw)
+        if unused:
+            raise ConfigError(f"calibration.{unused[0]}: not used with gradient = \"smoothed\" (the smoothed "
+                              f"gradient is not checked against itself)")
     if cfg["optimizer"] == "lbfgs" and cfg["gradient"] == "smoothed":
         raise ConfigError("calibration.optimizer = \"lbfgs\": its line search needs exact values and gradients; "
                           "with gradient = \"smoothed\" use \"adam\"")
@@ -501,8 +520,10 @@ def _problem(cfg: Calibration, out_dir: str, resume: bool) -> _Problem:
 
 
 def _compile(cfg: Calibration, opt, prob: _Problem, key0):
-    """The step's compiled pieces, (evaluate, update): evaluate(theta, it) -> (val, terms, pred, diag, grad)
-    by reverse mode or by the smoothed-loss estimator; update is the optimiser's step."""
+    """The step's compiled pieces, (evaluate, check, update).  evaluate(theta, it, estimator) -> (val, terms,
+    pred, diag, grad) by reverse mode (``"autodiff"``) or the smoothed-loss estimator (``"smoothed"``);
+    check(theta, it, grad) -> (reverse-mode, central-difference) directional derivatives along one random
+    direction (``estimators.directional_check``) and whether both runs completed; update is the optimiser's step."""
     tf, loss = prob.tf, prob.loss
     n_dir = cfg.directions or len(tf.names)
 
@@ -518,29 +539,34 @@ def _compile(cfg: Calibration, opt, prob: _Problem, key0):
     else:
         # one compiled update: the zoom line search calls the loss (and its gradient) inside
         update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g, value_fn=scalar_loss))
-    if cfg.gradient == "autodiff":
-        vg = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
+    reverse = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
+    smoothed = eqx.filter_jit(estimators.value_and_grad(lambda th: loss(tf.project(th)), cfg.sigma, n_dir))
+    probe = eqx.filter_jit(estimators.directional_check(lambda th: loss(tf.project(th)), cfg.sigma))
 
-        def evaluate(theta, it):
-            (val, (terms, pred, diag)), grad = vg(theta)
+    def evaluate(theta, it, estimator):
+        if estimator == "autodiff":
+            (val, (terms, pred, diag)), grad = reverse(theta)
             return val, terms, pred, diag, grad
-    else:
-        vg = eqx.filter_jit(estimators.value_and_grad(lambda th: loss(tf.project(th)), cfg.sigma, n_dir))
+        (val, (terms, pred, diag)), grad, (_, (_, preds, diags)) = smoothed(theta, jax.random.fold_in(key0, it))
+        # every perturbed run must have completed too
+        diag = {k: jnp.any(diags[k]) for k in ("bad", "shortened")}
+        pred = dict(pred, overflow=jnp.any(preds["overflow"]))
+        return val, terms, pred, diag, grad
 
-        def evaluate(theta, it):
-            (val, (terms, pred, diag)), grad, (_, (_, preds, diags)) = vg(theta, jax.random.fold_in(key0, it))
-            # every perturbed run must have completed too
-            diag = {k: jnp.any(diags[k]) for k in ("bad", "shortened")}
-            pred = dict(pred, overflow=jnp.any(preds["overflow"]))
-            return val, terms, pred, diag, grad
-    return evaluate, update
+    def check(theta, it, grad):
+        # a key of its own, so a check never reuses the smoothed estimator's directions
+        ad, fd, (_, (_, preds, diags)) = probe(theta, grad, jax.random.fold_in(jax.random.fold_in(key0, it), 1))
+        ok = not (bool(jnp.any(diags["bad"])) or bool(jnp.any(diags["shortened"])) or bool(jnp.any(preds["overflow"])))
+        return float(ad), float(fd), ok
+
+    return evaluate, check, update
 
 
-def _resize_at(cfg: Calibration, prob: _Problem, theta, params: dict, it: int, key0) -> None:
+def _resize_at(cfg: Calibration, prob: _Problem, theta, params: dict, it: int, key0, estimator: str) -> None:
     """The step or neighbour capacity was sized at other parameters: size it at ``params`` too (and at the
     smoothed estimator's perturbed points, any of which may have been the one that broke)."""
     prob.check.append({n: float(v) for n, v in params.items()})
-    if cfg.gradient == "smoothed":
+    if estimator == "smoothed":
         n_dir = cfg.directions or len(prob.tf.names)
         u = estimators.directions(jax.random.fold_in(key0, it), len(prob.tf.names), n_dir)
         for th in estimators.points(theta, u, cfg.sigma)[1:]:
@@ -588,7 +614,7 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
         tf = prob.tf
         opt = _optimizer(cfg)
         key0 = jax.random.key(cfg.seed)
-        evaluate, update = _compile(cfg, opt, prob, key0)
+        compiled = _compile(cfg, opt, prob, key0)
         theta = tf.to_theta({n: jnp.asarray(float(p.start)) for n, p in cfg.parameters.items()})
         opt_state = opt.init(theta)
         it0 = 0
@@ -601,6 +627,10 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
             logger.info(f"resuming at iteration {it0} from {ckpt}")
         else:
             rows = []
+        # "auto" starts with reverse mode and falls back for good once a check disagrees (adam only:
+        # the line search of lbfgs needs exact gradients); a resumed fit keeps the estimator it had
+        estimator = "smoothed" if cfg.gradient == "smoothed" or any(
+            r.get("estimator") == "smoothed" for r in rows) else "autodiff"
         wall0 = time.perf_counter()
         stop = "iterations"
         def complete(result):
@@ -611,7 +641,7 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
             # same physics: capacities only add no-op steps and padding; redo the iteration
             logger.info(f"  iteration {it}: the run at {_fmt(params)} exceeded the experiment's capacities; "
                         f"re-sizing it")
-            _resize_at(cfg, prob, theta, params, it, key0)
+            _resize_at(cfg, prob, theta, params, it, key0, estimator)
             return _compile(cfg, opt, prob, key0)
 
         def left_range(result, compiled, grows):
@@ -619,11 +649,35 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
                                     f"(neighbour capacity or step capacity exceeded): the parameters left the "
                                     f"range the experiment was sized for")
 
+        def gradient_at(compiled):
+            return grow_until_fits(lambda c: c[0](theta, it, estimator), compiled, fits=complete, grow=resized,
+                                   limit=1, fail=left_range)
+
         for it in range(it0, cfg.iterations):
             params = tf.to_params(theta)
-            (val, terms, pred, diag, grad), (evaluate, update), _ = grow_until_fits(
-                lambda compiled: compiled[0](theta, it), (evaluate, update), fits=complete, grow=resized, limit=1,
-                fail=left_range)
+            (val, terms, pred, diag, grad), compiled, _ = gradient_at(compiled)
+            checked = {"check_reverse": math.nan, "check_central": math.nan, "check_disagreement": math.nan}
+            if estimator == "autodiff" and cfg.check_every and it % cfg.check_every == 0 and bool(
+                    jnp.all(jnp.isfinite(grad))):
+                ad, fd, ok = compiled[1](theta, it, grad)
+                if not ok:
+                    logger.info(f"  iteration {it}: gradient check skipped (a run of the check exceeded the "
+                                f"experiment's capacities)")
+                else:
+                    rel = estimators.disagreement(ad, fd)
+                    checked = {"check_reverse": ad, "check_central": fd, "check_disagreement": rel}
+                    if not math.isfinite(rel) or rel > cfg.check_tolerance:
+                        fall_back = cfg.gradient == "auto" and cfg.optimizer == "adam"
+                        logger.warning(
+                            f"  iteration {it}: the gradient check disagrees: along a random direction reverse "
+                            f"mode gives dL/du = {ad:.4e}, the central difference of step sigma = {cfg.sigma:g} "
+                            f"gives {fd:.4e} (disagreement {rel:.3g} > check_tolerance = {cfg.check_tolerance:g}); "
+                            + ("falling back to the smoothed estimator for the rest of the fit"
+                               if fall_back else "reverse mode is kept (gradient = \"autodiff\" or lbfgs): the fit "
+                               "may follow noise; see the README's \"Where gradients stop meaning anything\""))
+                        if fall_back:
+                            estimator = "smoothed"
+                            (val, terms, pred, diag, grad), compiled, _ = gradient_at(compiled)
             if not (bool(jnp.isfinite(val)) and bool(jnp.all(jnp.isfinite(grad)))):
                 raise CalibrationError(f"iteration {it}: non-finite loss {float(val)!r} or gradient "
                                        f"{np.asarray(grad).tolist()} at {_fmt(params)}; the last saved iterate (if any) "
@@ -631,7 +685,8 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
             row = {"iteration": it, "loss": float(val), **{f"term_{k}": float(v) for k, v in terms.items()},
                    **{n: float(v) for n, v in params.items()},
                    **{f"grad_{n}": float(g) for n, g in zip(tf.names, grad)},  # d loss / d theta_n
-                   "grad_norm": float(jnp.linalg.norm(grad)), "wall_s": time.perf_counter() - wall0}
+                   "grad_norm": float(jnp.linalg.norm(grad)), "estimator": estimator, **checked,
+                   "wall_s": time.perf_counter() - wall0}
             if prob.law:
                 obs_name = cfg.reference.observable
                 row.update({f"{obs_name}_{law_reference.term_name(m)}": float(v)
@@ -645,7 +700,7 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
                 stop = f"loss below tolerance {cfg.tolerance:g}"
                 _save_checkpoint(ckpt, it, theta, opt_state, best)
                 break
-            updates, opt_state = update(grad, opt_state, theta, val)
+            updates, opt_state = compiled[2](grad, opt_state, theta, val)
             new = tf.project(optax.apply_updates(theta, updates))
             if not bool(jnp.all(jnp.isfinite(new))):
                 raise CalibrationError(f"iteration {it}: the optimiser produced a non-finite step "
@@ -721,7 +776,8 @@ def _read_rows(path):
     if not os.path.exists(path):
         return []
     with open(path, newline="", encoding="utf-8") as f:
-        return [{k: (int(v) if k == "iteration" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+        return [{k: (int(v) if k == "iteration" else v if k == "estimator" else float(v)) for k, v in r.items()}
+                for r in csv.DictReader(f)]
 
 
 def _plots(out_dir, rows, cfg, exp, obs, ref, tf, theta, published=None):

@@ -83,4 +83,32 @@ def value_and_grad(fun, sigma: float, n: int):
     return vg
 
 
-__all__ = ["directions", "points", "estimate", "value_and_grad"]
+def directional_check(fun, sigma: float):
+    """``(theta, g, key) -> (g . u, dL/du, (values, auxes))``: a gradient check along one random direction.
+
+    u is :func:`directions` (one, of length sqrt(d)) and dL/du the central
+    difference [L(theta + sigma u) - L(theta - sigma u)] / (2 sigma), i.e. the
+    directional derivative of the loss smoothed over the segment of half-length
+    sigma sqrt(d) along u.  Where reverse mode differentiates the trend the two
+    agree to O(sigma^2) (exactly for a quadratic loss); past the onset of chaos
+    reverse mode returns the ripple's derivative and they disagree by orders of
+    magnitude (BENCHMARKS.md).  Two runs; ``values`` are L(theta + sigma u),
+    L(theta - sigma u) and ``auxes`` their aux, to check that each completed."""
+    if not sigma > 0:
+        raise ValueError(f"sigma = {sigma!r}: the check's step must be > 0")
+
+    def check(theta, g, key):
+        u = directions(key, theta.shape[0], 1, theta.dtype)
+        vals, aux = jax.lax.map(fun, points(theta, u, sigma)[1:])
+        return jnp.dot(g, u[0]), (vals[0] - vals[1]) / (2.0 * sigma), (vals, aux)
+
+    return check
+
+
+def disagreement(ad, fd) -> float:
+    """|ad - fd| / max(|ad|, |fd|), 0 when both vanish: 0 for agreement, up to 2 for opposite signs."""
+    scale = max(abs(ad), abs(fd))
+    return abs(ad - fd) / scale if scale > 0 else 0.0
+
+
+__all__ = ["directions", "points", "estimate", "value_and_grad", "directional_check", "disagreement"]

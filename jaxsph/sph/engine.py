@@ -197,8 +197,11 @@ class FixedSteps(Policy):
     ``truncate`` = K cuts the reverse-mode tangent every K accepted steps (a truncated adjoint:
     the state, the stepper's carry and the clock enter accepted step K j as constants), so a
     gradient sees only the parameters' influence over the last K steps or fewer; the forward values
-    are unchanged.  Meant for measuring the bias of truncated gradients through chaotic
-    damage dynamics (issue 17; BENCHMARKS.md), not a default.
+    are unchanged.  ``window`` = W [s] cuts it at every step that starts before t_end - W, so a
+    gradient sees the parameters' influence over the last W seconds only (a last-window adjoint
+    measured back from the end; the state entering the window is a constant).  Both are meant for
+    measuring the bias of truncated gradients through chaotic damage dynamics (issue 17;
+    BENCHMARKS.md), not defaults.
     """
 
     n_steps: int = eqx.field(static=True)
@@ -208,10 +211,13 @@ class FixedSteps(Policy):
     list_limit: float | None = eqx.field(static=True, default=None)
     dt_min: float = 0.0
     truncate: int | None = eqx.field(static=True, default=None)
+    window: float | None = eqx.field(static=True, default=None)
 
     def __post_init__(self):
         if self.truncate is not None and not (isinstance(self.truncate, int) and self.truncate >= 1):
             raise ValueError(f"FixedSteps.truncate = {self.truncate!r}: a whole number of steps >= 1, or None")
+        if self.window is not None and not (isinstance(self.window, (int, float)) and self.window > 0):
+            raise ValueError(f"FixedSteps.window = {self.window!r}: a positive time (s), or None")
 
     @eqx.filter_jit
     def advance(self, model, stepper, spec, state, nlist, carry, t, t_end, step0):
@@ -226,6 +232,8 @@ class FixedSteps(Policy):
                 done = st.step - step0
                 at = (st.t < t_end) & (st.code == OK) & (done > 0) & (done % self.truncate == 0)
                 state, carry, st = _cut_tangent(at, (state, carry, st))
+            if self.window is not None:
+                state, carry, st = _cut_tangent(st.t < t_end - self.window, (state, carry, st))
             # no step is rejected here: rebuild when the list is mostly used up, or when the
             # coming step (guessed as 1.5 x the last one) would leave it stale
             guess = jnp.minimum(dt_limit, 1.5 * st.dt)
