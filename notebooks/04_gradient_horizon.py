@@ -188,7 +188,7 @@ for (T, seed), (rev, cd) in sorted(table.items()):
 #
 # A twin fit of the Weibull exponent m (start 7, truth 9) to the observables at 0.25 s, with the
 # default `gradient = "auto"`: reverse mode, checked at the first iteration against a central
-# difference of step σ = 0.2 (in ln m) along one random direction. The check disagrees, the
+# difference of step `check_sigma` = 1e-3 (in ln m) along one random direction. The check disagrees, the
 # log says so, and the fit continues with the smoothed estimator (2n + 1 = 3 runs per gradient
 # for one parameter). `trajectory.csv` records the estimator and the check.
 

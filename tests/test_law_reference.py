@@ -155,8 +155,7 @@ observable = "largest_intact"
      "calibration.reference.truth: belongs to kind = \"twin\""),
     (("kind = \"law\"", "kind = \"twin\"\ntruth = { weibull_k = 1e35 }"),
      "calibration.reference.law: belongs to kind = \"law\""),
-    (("gradient = \"smoothed\"", "gradient = \"autodiff\"\ncheck_every = 0"),
-     "calibration.sigma: not used with gradient = \"autodiff\" and check_every = 0"),
+    (("gradient = \"smoothed\"", "gradient = \"autodiff\""), "calibration.sigma: only used by the smoothed"),
     (("gradient = \"smoothed\"", "gradient = \"smoothed\"\ncheck_tolerance = 0.3"),
      "calibration.check_tolerance: not used with gradient = \"smoothed\""),
 ])

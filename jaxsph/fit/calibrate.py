@@ -29,7 +29,7 @@ Gradients: ``autodiff`` (reverse mode through the run), ``smoothed``
 for horizons past the onset of chaos in the damage dynamics, where reverse
 mode is exact for the realised trajectory and useless for the trend, or
 ``auto`` (the default): reverse mode, checked every ``check_every``
-iterations against a central difference of step ``sigma`` along one random
+iterations against a central difference of step ``check_sigma`` along one random
 direction (2 runs, ``estimators.directional_check``); at the first
 disagreement beyond ``check_tolerance`` a warning names the iteration and the
 fit goes on with ``smoothed`` (with ``autodiff``, or with lbfgs, the check
@@ -93,10 +93,15 @@ CALIBRATION = {
                     choice("auto", "autodiff", "smoothed")),
     "check_every": Key(5, "", "autodiff/auto: a gradient check every this many iterations (and at the first): the "
                        "directional derivative along one random direction by reverse mode against the central "
-                       "difference of step sigma (2 runs); 0 = never", int_at_least(0), (int,)),
+                       "difference of step check_sigma (2 runs); 0 = never", int_at_least(0), (int,)),
+    "check_sigma": Key(1e-3, "theta", "autodiff/auto: the gradient check's step along its direction (in ln p for "
+                       "log parameters: 1e-3 = +-0.1 %); small, so that the curvature of the loss does not count as "
+                       "a disagreement (a 2 % step in Weibull m moves every flaw threshold by ~1.6 activation "
+                       "widths); past the onset of chaos reverse mode is off by orders of magnitude at any step",
+                       positive, NUM),
     "check_tolerance": Key(0.5, "", "autodiff/auto: the check disagrees when |g.u - dL/du| > tolerance x "
                            "max(|g.u|, |dL/du|)", positive, NUM),
-    "sigma": Key(0.2, "theta", "smoothed and the gradient check: perturbation scale sigma in the optimisation variables (ln p for "
+    "sigma": Key(0.2, "theta", "smoothed (and auto once it falls back): perturbation scale sigma in the optimisation variables (ln p for "
                      "log parameters: 0.2 = +-20 %)", positive, NUM),
     "directions": Key(0, "", "smoothed (and auto once it falls back): antithetic directions n per gradient (0 = "
                       "one per parameter)",
@@ -192,12 +197,17 @@ def loads(text: str, base_dir: str = ".") -> Calibration:
         if (lo is not None and x0 < lo) or (hi is not None and x0 > hi):
             raise ConfigError(f"{where}: the bounds [{lo}, {hi}] exclude start = {x0!r}")
         cfg["parameters"][name] = p
-    if cfg["gradient"] == "autodiff" and cfg["check_every"] == 0:
-        unused = sorted(k for k in ("sigma", "directions", "seed", "check_tolerance") if k in raw)
+    if cfg["gradient"] == "autodiff":
+        unused = sorted(k for k in ("sigma", "directions") if k in raw)
         if unused:
-            raise ConfigError(f"calibration.{unused[0]}: not used with gradient = \"autodiff\" and check_every = 0")
+            raise ConfigError(f"calibration.{unused[0]}: only used by the smoothed estimator (gradient is "
+                              f"\"autodiff\")")
+    if cfg["gradient"] != "smoothed" and cfg["check_every"] == 0:
+        unused = sorted(k for k in ("check_sigma", "check_tolerance") if k in raw)
+        if unused:
+            raise ConfigError(f"calibration.{unused[0]}: not used with check_every = 0 (no gradient check)")
     if cfg["gradient"] == "smoothed":
-        unused = sorted(k for k in ("check_every", "check_tolerance") if k in raw)
+        unused = sorted(k for k in ("check_every", "check_sigma", "check_tolerance") if k in raw)
         if unused:
             raise ConfigError(f"calibration.{unused[0]}: not used with gradient = \"smoothed\" (the smoothed "
                               f"gradient is not checked against itself)")
@@ -541,7 +551,7 @@ def _compile(cfg: Calibration, opt, prob: _Problem, key0):
         update = eqx.filter_jit(lambda g, st, th, v: opt.update(g, st, th, value=v, grad=g, value_fn=scalar_loss))
     reverse = eqx.filter_jit(jax.value_and_grad(loss, has_aux=True))
     smoothed = eqx.filter_jit(estimators.value_and_grad(lambda th: loss(tf.project(th)), cfg.sigma, n_dir))
-    probe = eqx.filter_jit(estimators.directional_check(lambda th: loss(tf.project(th)), cfg.sigma))
+    probe = eqx.filter_jit(estimators.directional_check(lambda th: loss(tf.project(th)), cfg.check_sigma))
 
     def evaluate(theta, it, estimator):
         if estimator == "autodiff":
@@ -670,7 +680,7 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
                         fall_back = cfg.gradient == "auto" and cfg.optimizer == "adam"
                         logger.warning(
                             f"  iteration {it}: the gradient check disagrees: along a random direction reverse "
-                            f"mode gives dL/du = {ad:.4e}, the central difference of step sigma = {cfg.sigma:g} "
+                            f"mode gives dL/du = {ad:.4e}, the central difference of step check_sigma = {cfg.check_sigma:g} "
                             f"gives {fd:.4e} (disagreement {rel:.3g} > check_tolerance = {cfg.check_tolerance:g}); "
                             + ("falling back to the smoothed estimator for the rest of the fit"
                                if fall_back else "reverse mode is kept (gradient = \"autodiff\" or lbfgs): the fit "
