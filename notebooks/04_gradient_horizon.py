@@ -178,9 +178,10 @@ for (T, seed), (rev, cd) in sorted(table.items()):
     print(f"T = {T:4g} s, flaw seed {seed}: reverse mode {rev: .4g}   central difference (3 %) {cd: .4g}")
 
 # %% [markdown]
-# At 0.15 s, where damage has just begun at this resolution, the two agree (reverse mode is the
-# right tool there: the twin experiments of notebook 02); at 0.25 s reverse mode is off by orders of magnitude with a random sign while
-# the trend is the same for both realisations. Averaging the pathwise derivative over flaw
+# At 0.15 s damage has just begun at this resolution (section 1: S_D ≈ 0.05, the perturbation is
+# still small). At 0.25 s reverse mode is off by orders of magnitude, with a random sign (measured
+# when this notebook was written: −7.4e8 and −2.8e6), while the trend is the same for both
+# realisations (0.48 and 0.43). Averaging the pathwise derivative over flaw
 # realisations would need astronomically many runs at this growth rate (BENCHMARKS.md: ~1e39 for
 # 20 % at 516 particles).
 #

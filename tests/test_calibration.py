@@ -138,8 +138,10 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_optimizer_blowing_up_is_a_clear_error(tmp_path):
-    """No bounds and an absurd step: ln m jumps by ~1e3, the run goes non-finite."""
-    t = text(iterations=5, lr=1e3, bounds="")
+    """No bounds and an absurd step: ln m jumps by ~1e3, the run goes non-finite.  Reverse mode
+    without the check: the smoothed estimator the default falls back to at 0.2 s stays finite there."""
+    t = text(iterations=5, lr=1e3, bounds="").replace("iterations = 5", "iterations = 5\ngradient = \"autodiff\"\n"
+                                                      "check_every = 0")
     with pytest.raises(calibrate.CalibrationError, match=r"non-finite|did not complete"):
         calibrate.calibrate(calibrate.loads(t), t, str(tmp_path / "nan"), progress=False)
     assert os.path.exists(tmp_path / "nan" / "trajectory.csv")

@@ -101,8 +101,8 @@ CALIBRATION = {
                        positive, NUM),
     "check_tolerance": Key(0.5, "", "autodiff/auto: the check disagrees when |g.u - dL/du| > tolerance x "
                            "max(|g.u|, |dL/du|)", positive, NUM),
-    "sigma": Key(0.2, "theta", "smoothed (and auto once it falls back): perturbation scale sigma in the optimisation variables (ln p for "
-                     "log parameters: 0.2 = +-20 %)", positive, NUM),
+    "sigma": Key(0.2, "theta", "smoothed (and auto once it falls back): perturbation scale sigma in the "
+                 "optimisation variables (ln p for log parameters: 0.2 = +-20 %)", positive, NUM),
     "directions": Key(0, "", "smoothed (and auto once it falls back): antithetic directions n per gradient (0 = "
                       "one per parameter)",
                       int_at_least(0), (int,)),
@@ -680,7 +680,8 @@ def calibrate(cfg: Calibration | None, text: str, out_dir: str, *, resume: bool 
                         fall_back = cfg.gradient == "auto" and cfg.optimizer == "adam"
                         logger.warning(
                             f"  iteration {it}: the gradient check disagrees: along a random direction reverse "
-                            f"mode gives dL/du = {ad:.4e}, the central difference of step check_sigma = {cfg.check_sigma:g} "
+                            f"mode gives dL/du = {ad:.4e}, the central difference of step check_sigma = "
+                            f"{cfg.check_sigma:g} "
                             f"gives {fd:.4e} (disagreement {rel:.3g} > check_tolerance = {cfg.check_tolerance:g}); "
                             + ("falling back to the smoothed estimator for the rest of the fit"
                                if fall_back else "reverse mode is kept (gradient = \"autodiff\" or lbfgs): the fit "
