@@ -9,10 +9,11 @@ The packages follow the phases of an impact (README, "Architecture"); each uses 
     gravity     self-gravity (direct sum, particle mesh) and the Barnes-Hut tree
     post        fragments, bound mass, SFDs, energetics and scaling laws, run analysis
     nbody       spheres, collisions, reaccumulation, the SPH-to-sphere handoff
-    impact      config schema and presets, scenario, model building, runs, the whole chain
+    impact      config schema and presets, scenario, model building, runs, the whole chain,
+                sweeps of whole impacts (angle x speed x flaw seed)
     verify      verification problems against exact solutions, with their verdicts
     fit         the differentiable experiment, objectives, gradient estimators, calibration,
-                ensembles, Q*_D
+                the experiment's vmapped ensembles, Q*_D
 
 The top-level modules are the ground floor: ``state`` (the particle pytree), ``space``, ``kernels``,
 ``lattice``, ``io`` (HDF5 snapshots, atomic writers), ``schema`` (config building blocks and typed
@@ -31,6 +32,7 @@ from jaxsph.impact.config import Config, load as load_config, preset
 from jaxsph.impact.model import plan
 from jaxsph.impact.pipeline import impact as run_impact, reaccumulate_file
 from jaxsph.impact.runner import run
+from jaxsph.impact.sweep import resume as resume_sweep, sweep as sweep_impacts
 from jaxsph.io import read_snapshot, write_snapshot
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials import MaterialSet, material
@@ -46,5 +48,5 @@ from jaxsph.state import ParticleState, make_state
 __all__ = ["__version__", "G_SI", "Adaptive", "Config", "ConfigError", "CubicSpline", "Experiment", "FixedSteps",
            "MaterialSet", "NBody", "ParticleState", "Solid", "Spheres", "analyze_run", "analyze_snapshot",
            "calibrate", "ensemble", "find_qstar", "friends_of_friends", "load_config", "make_experiment",
-           "make_state", "make_stepper", "material", "plan", "preset", "read_snapshot", "reaccumulate_file", "run",
-           "run_impact", "simulate", "write_snapshot"]
+           "make_state", "make_stepper", "material", "plan", "preset", "read_snapshot", "reaccumulate_file",
+           "resume_sweep", "run", "run_impact", "simulate", "sweep_impacts", "write_snapshot"]

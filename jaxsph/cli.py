@@ -13,7 +13,9 @@
     jaxsph analyze DIR [--time T]              fragments.csv, summary.json and PNG figures
     jaxsph calibrate CONFIG.toml --out DIR     fit parameters to reference observables (optax)
     jaxsph calibrate --resume DIR              continue an interrupted calibration
-    jaxsph ensemble --preset seed-1km --particles 500 --angles 15,30,45,60 --end-time 0.1 --out DIR
+    jaxsph ensemble --preset seed-1km --particles 2000 --angles 15,45,75 --seeds 3 --out DIR   whole impacts
+    jaxsph ensemble --resume DIR               continue a sweep: only its unfinished members run
+    jaxsph ensemble --preset seed-1km --particles 500 --angles 15,30,45 --phase experiment --end-time 0.1 --out DIR
     jaxsph qstar --material basalt --radii 0.1,10,1000 --speeds 5000 --out DIR   Q*_D by bisection
     jaxsph materials            list the material library (SI units, sources)
     jaxsph --version
@@ -207,14 +209,73 @@ def _calibrate(args) -> int:
 
 
 def _ensemble(args) -> int:
+    from jaxsph.impact import config, sweep
+
+    _join_processes(args)
+    if args.resume:
+        given = [f for f, v in (("CONFIG", args.config), ("--preset", args.preset), ("--out", args.out),
+                                ("--particles", args.particles), ("--speeds", args.speeds), ("--seeds", args.seeds),
+                                ("--end-time", args.end_time), ("--nbody-end-time", args.nbody_end_time),
+                                ("--sfd-diameters", args.sfd_diameters)) if v is not None]
+        if given:
+            raise config.ConfigError(f"--resume DIR takes no {', '.join(given)}: the sweep's own config.toml and "
+                                     f"sweep.json define it")
+        res = sweep.resume(args.resume, progress=not args.quiet)
+        out = args.resume
+    else:
+        if not args.out:
+            raise config.ConfigError("give --out DIR (or --resume DIR)")
+        cfg, text = _config_text(args)
+        angles = _floats(args.angles, "--angles")
+        speeds = _floats(args.speeds, "--speeds") if args.speeds else None
+        if args.phase == "experiment":
+            return _ensemble_experiment(args, cfg, angles, speeds)
+        if args.end_time is not None or args.devices is not None:
+            raise config.ConfigError("--end-time and --devices apply to --phase experiment; members of --phase "
+                                     f"{args.phase} end at their own auto end (set [run] end_time in the config)")
+        diameters = _floats(args.sfd_diameters, "--sfd-diameters") if args.sfd_diameters else None
+        res = sweep.sweep(text, args.out, angles=angles, speeds=speeds,
+                          seeds=1 if args.seeds is None else args.seeds, phase=args.phase, diameters=diameters,
+                          nbody_end_time=args.nbody_end_time, progress=not args.quiet)
+        out = args.out
+    print(json.dumps({"out": out, "members": len(res["rows"]), "wall_s": res["wall_s"],
+                      "files": "ensemble.csv, ensemble.json, ensemble.png, sfds.png, members/NNN/"}, indent=2))
+    return 0
+
+
+def _join_processes(args) -> None:
+    """``jax.distributed.initialize`` before anything starts a JAX backend: with --distributed alone from
+    the environment (SLURM, Open MPI), else from --coordinator, --num-processes and --process-id."""
+    from jaxsph.impact import config
+
+    given = {"--coordinator": args.coordinator, "--num-processes": args.num_processes,
+             "--process-id": args.process_id}
+    if not args.distributed and all(v is None for v in given.values()):
+        return
+    import jax
+
+    if any(v is not None for v in given.values()):
+        missing = [k for k, v in given.items() if v is None]
+        if missing:
+            raise config.ConfigError(f"{', '.join(missing)}: give --coordinator HOST:PORT, --num-processes N and "
+                                     f"--process-id I together (or --distributed alone on SLURM / Open MPI)")
+        if not 0 <= args.process_id < args.num_processes:
+            raise config.ConfigError(f"--process-id = {args.process_id}: must lie in [0, --num-processes = "
+                                     f"{args.num_processes})")
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    else:
+        jax.distributed.initialize()
+
+
+def _ensemble_experiment(args, cfg, angles, speeds) -> int:
     from jaxsph.impact import config
     from jaxsph.fit import ensemble
 
-    if not args.out:
-        raise config.ConfigError("give --out DIR")
-    cfg, text = _config_text(args)
-    angles = _floats(args.angles, "--angles")
-    speeds = _floats(args.speeds, "--speeds") if args.speeds else None
+    if args.end_time is None:
+        raise config.ConfigError("--phase experiment: give --end-time T (the fixed simulated time of every member)")
+    if args.seeds not in (None, 1) or args.nbody_end_time is not None or args.sfd_diameters:
+        raise config.ConfigError("--seeds, --nbody-end-time and --sfd-diameters apply to --phase all or sph")
     res = ensemble.sweep(cfg, args.out, angles=angles, speeds=speeds, end_time=args.end_time,
                          devices=args.devices, progress=not args.quiet)
     print(json.dumps({"out": args.out, "members": len(res["rows"]), "devices": res["devices"],
@@ -332,17 +393,41 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--quiet", action="store_true")
     ca.set_defaults(func=_calibrate)
 
-    en = sub.add_parser("ensemble", help="a vmapped sweep of one impact over angles (and speeds), sharded over "
-                                         "devices; plots outcome versus angle")
+    en = sub.add_parser(
+        "ensemble", help="a sweep of whole impacts over angle x speed x flaw seed (fragmentation, handoff, N-body), "
+                         "resumable member by member; or the differentiable experiment's vmapped batch",
+        description="Every member (angle x speed x flaw seed) runs the chain of `jaxsph impact` (--phase all) or "
+                    "its fragmentation phase (--phase sph) in DIR/members/NNN/, one after the other; "
+                    "DIR/ensemble.csv, ensemble.json, ensemble.png, sfds.png summarise them "
+                    "(jaxsph.impact.sweep). --phase experiment runs instead the fixed-step differentiable "
+                    "experiment of `calibrate` as one vmapped batch to --end-time, sharded over devices "
+                    "(jaxsph.fit.ensemble).")
     en.add_argument("config", nargs="?", help="run config (TOML)")
     en.add_argument("--preset", help="a built-in preset instead of a config")
     en.add_argument("--particles", type=int, help="with --preset: target particle count")
     en.add_argument("--angles", default="0,15,30,45,60,75", help="impact angles [deg], comma-separated")
     en.add_argument("--speeds", help="impact speeds [m/s], comma-separated (default: the config's); the sweep "
-                                     "is every angle x speed")
-    en.add_argument("--end-time", type=float, required=True, help="simulated time of every member [s]")
-    en.add_argument("--devices", type=int, help="shard over this many devices (default: all)")
-    en.add_argument("--out", help="output directory")
+                                     "is every angle x speed x seed")
+    en.add_argument("--seeds", type=int, help="number of flaw realisations per (angle, speed): seeds run.seed, "
+                                              "run.seed + 1, ... (default 1)")
+    en.add_argument("--phase", choices=["all", "sph", "experiment"], default="all",
+                    help="all: the whole chain (default); sph: the fragmentation phase to its auto end; "
+                         "experiment: the vmapped differentiable experiment to --end-time")
+    en.add_argument("--nbody-end-time", type=float, dest="nbody_end_time",
+                    help="--phase all: override [reaccumulation] end_time [s after the handoff]")
+    en.add_argument("--sfd-diameters", dest="sfd_diameters",
+                    help="diameters D [m] of the N(>D) columns, comma-separated (default 5, 10, 20 %% of the "
+                         "target's diameter)")
+    en.add_argument("--end-time", type=float, help="--phase experiment: simulated time of every member [s]")
+    en.add_argument("--devices", type=int, help="--phase experiment: shard over this many devices (default: all)")
+    en.add_argument("--out", help="output directory (new or empty)")
+    en.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR: only unfinished members run")
+    en.add_argument("--distributed", action="store_true",
+                    help="one process of a jax.distributed run (SLURM / Open MPI: rank and coordinator from the "
+                         "environment); members are split over the processes, DIR must be on a shared file system")
+    en.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (process 0's address)")
+    en.add_argument("--num-processes", type=int, dest="num_processes", help="jax.distributed: number of processes")
+    en.add_argument("--process-id", type=int, dest="process_id", help="jax.distributed: this process's rank")
     en.add_argument("--quiet", action="store_true")
     en.set_defaults(func=_ensemble)
 

@@ -54,6 +54,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import glob
+import json
 import os
 import re
 import tempfile
@@ -94,6 +95,21 @@ def atomic_h5(path: str, fill) -> str:
             fill(f)
 
     return atomic_write(path, write)
+
+
+def write_text(path: str, text: str) -> str:
+    """Write a text file atomically (:func:`atomic_write`)."""
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    return atomic_write(path, write)
+
+
+def write_json(path: str, obj) -> str:
+    """Write ``obj`` as indented JSON atomically (:func:`atomic_write`); numpy scalars are written as floats."""
+    return write_text(path, json.dumps(obj, indent=2, default=float) + "\n")
 
 
 def write_csv(path: str, rows, columns) -> str:

@@ -14,7 +14,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 NB_DIR = os.path.join(ROOT, "notebooks")
-NOTEBOOKS = ["01_seed_case.py", "02_calibration.py", "03_angle_ensemble.py", "04_gradient_horizon.py"]
+NOTEBOOKS = ["01_seed_case.py", "02_calibration.py", "03_angle_ensemble.py", "04_gradient_horizon.py",
+             "05_impact_sweep.py"]
 CELL_TIMEOUT_S = 600
 
 

@@ -1,4 +1,5 @@
-"""Ensembles of one impact over angle and speed: one ``vmap``, sharded over devices.
+"""The differentiable experiment's ensemble over angle and speed: one ``vmap``, sharded over devices
+(``jaxsph ensemble --phase experiment``; sweeps of whole impacts are :mod:`jaxsph.impact.sweep`).
 
 Every member shares the particles, flaws, capacities and step count of one
 ``experiment.Experiment``; only (angle, speed) differ, so the batch is
@@ -40,25 +41,17 @@ from jaxsph.io import write_csv
 from jaxsph.logs import log_to, logger
 from jaxsph.fit.experiment import Experiment, make_experiment
 from jaxsph.impact.config import Config
+from jaxsph.impact.sweep import grid
 from jaxsph.fit.objectives import Observation, default_observation
 
 SCALARS = ("largest_remnant", "mean_damage", "ejecta", "fragments")
 
 
 def members(angles, speeds) -> tuple[np.ndarray, np.ndarray]:
-    """The sweep's (angle, speed) pairs: every angle x every speed, angle fastest."""
-    a = np.asarray(angles, np.float64)
-    s = np.asarray(speeds, np.float64)
-    if a.ndim != 1 or s.ndim != 1 or a.size == 0 or s.size == 0:
-        raise ValueError("angles and speeds must be non-empty lists")
-    bad = a[(a < 0) | (a >= 90) | ~np.isfinite(a)]
-    if bad.size:
-        raise ValueError(f"angles {bad.tolist()}: must lie in [0, 90) degrees from the surface normal")
-    bad = s[(s <= 0) | ~np.isfinite(s)]
-    if bad.size:
-        raise ValueError(f"speeds {bad.tolist()}: must be > 0 (m/s)")
-    A, S = np.meshgrid(a, s)
-    return A.ravel(), S.ravel()
+    """The batch's (angle, speed) pairs: every angle x every speed, angle fastest (validated as
+    :func:`jaxsph.impact.sweep.grid`'s)."""
+    g = grid(angles, speeds, [0])
+    return np.asarray([m.angle for m in g], np.float64), np.asarray([m.speed for m in g], np.float64)
 
 
 def _member(exp: Experiment, obs: Observation, angle, speed):

@@ -28,7 +28,6 @@ Q*_D over BA99's curve).
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import math
 import os
@@ -43,7 +42,7 @@ from jaxsph.impact import runner
 from jaxsph.impact.model import snapshot_inputs
 from jaxsph.impact import config as _config
 from jaxsph.materials import library as _materials
-from jaxsph.io import atomic_write, write_csv
+from jaxsph.io import write_csv
 
 log = logging.getLogger("jaxsph.fit.qstar")
 
@@ -194,14 +193,10 @@ def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
 
 
 def _write(out_dir: str, trials: list[Trial], results: list[dict]) -> None:
-    def js(path):
-        with open(path, "w", encoding="utf-8") as f:
-            json.dump(results, f, indent=2)
-
     write_csv(os.path.join(out_dir, "qstar.csv"),
               [[t.radius, t.speed, t.q, t.Q, t.m_lr, t.regime, os.path.relpath(t.run_dir, out_dir)] for t in trials],
               ["radius_m", "speed_m_s", "q_over_ba99", "Q_J_per_kg", "M_LR_over_M_tot", "regime", "run_dir"])
-    atomic_write(os.path.join(out_dir, "qstar.json"), js)
+    io.write_json(os.path.join(out_dir, "qstar.json"), results)
 
 
 def plot(out_dir: str, material: str, results: list[dict]) -> None:

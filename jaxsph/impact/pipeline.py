@@ -205,17 +205,23 @@ def _plots(out_dir, res, D, rel, m, impact, target_diameter):
         save_figure(fig, os.path.join(out_dir, "remnant_law.png"))
 
 
-def _target_radius(p) -> float:
+def target_radius(p) -> float:
+    """Equivalent radius [m] of the plan's target body (the first body without an impact)."""
     names = [b.name for b in p.bodies]
     return (p.bodies[names.index(p.impact.target)] if p.impact else p.bodies[0]).equivalent_radius
 
 
-def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots: bool = True) -> dict:
-    """Fragmentation, handoff, reaccumulation and analysis of ``cfg`` into ``out_dir``."""
+def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots: bool = True,
+           resume: bool = False) -> dict:
+    """Fragmentation, handoff, reaccumulation and analysis of ``cfg`` into ``out_dir``.
+
+    ``resume``: continue the fragmentation phase in ``out_dir`` from its last snapshot (``runner.run``'s
+    resume; a finished phase returns at once) and run the handoff and the N-body phase again from its end:
+    the N-body phase has no snapshot resume, and rerunning it from the same handoff repeats it exactly."""
     from jaxsph.post import analysis
 
     wall = time.perf_counter()
-    sph = runner.run(cfg, text, out_dir, progress=progress)
+    sph = runner.run(cfg, text, out_dir, progress=progress, resume=resume)
     t_sph = time.perf_counter() - wall
     inputs = _model.post_inputs(cfg)
     frag_summary = analysis.analyze_run(out_dir, **inputs, plots=plots)
@@ -230,7 +236,7 @@ def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots
     t0 = float(sph["t"])
     handoff.write(os.path.join(out_dir, f"{name}.handoff.h5"), s, hinfo, t0, text)
     p = _model.plan(cfg, text)
-    R = _target_radius(p)
+    R = target_radius(p)
     res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, name, target_radius=R, progress=progress)
     extra = {"handoff_time_s": t0, "handoff": hinfo, "sph_wall_s": t_sph, "nbody_wall_s": ninfo["wall_s"],
              "nbody_steps": ninfo["steps"], "nbody_energy_error": ninfo["energy_error_final"],
@@ -265,7 +271,7 @@ def reaccumulate_file(handoff_path: str, out_dir: str, cfg: Config | None = None
         raise runner.RunError(f"output directory {out_dir!r} is not empty")
     os.makedirs(out_dir, exist_ok=True)
     p = _model.plan(cfg, text)
-    R = _target_radius(p)
+    R = target_radius(p)
     t0 = float(attrs.get("time", 0.0))
     res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg.run.name, target_radius=R, progress=progress)
     extra = {"nbody_wall_s": ninfo["wall_s"], "nbody_steps": ninfo["steps"], "source": handoff_path}

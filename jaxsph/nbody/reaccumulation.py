@@ -16,8 +16,10 @@ and after that the segment stops with ``overflow`` so the driver raises the
 capacity and redoes it.  The compiled loop is a ``lax.while_loop`` over steps
 up to the segment's end time; the driver (:func:`run`) goes in segments
 of ``check_steps`` steps (and at outputs); in between it sets escaping bodies
-aside, compacts the arrays when few slots are still active (a new shape
-compiles anew) and checks the energy.
+aside, compacts the arrays when few slots are still active and checks the
+energy.  The arrays hold ``spheres.slots_for(n)`` slots, a fixed ladder of
+sizes (the rest dead, empty slots): a compaction, or another run of similar
+size, reuses the compiled programs of its slot count instead of compiling anew.
 
 Energy bookkeeping: E = K + W + E_dissipated + E_absorbed + E_removed stays at its
 initial value up to the integrator's error, where K includes spin, W = 1/2
@@ -347,8 +349,10 @@ def compact(c: Carry, fill: float = 0.3, retire: bool = True) -> tuple[Carry, sp
     if keep.sum() >= fill * s.n:
         return c, no
     out = sp.select(s, alive & aside & ~touch)
-    sub = lambda a: jnp.asarray(np.asarray(a)[keep])
-    c2 = dataclasses.replace(c, s=sp.select(s, keep), acc=sub(c.acc), pot=sub(c.pot))
+    slots = sp.slots_for(int(keep.sum()))
+    sub = lambda a: jnp.asarray(np.concatenate([np.asarray(a)[keep], np.zeros((slots - keep.sum(),) + a.shape[1:],
+                                                                              a.dtype)]))
+    c2 = dataclasses.replace(c, s=sp.pad(sp.select(s, keep), slots), acc=sub(c.acc), pot=sub(c.pot))
     return c2, out
 
 
@@ -394,7 +398,7 @@ def run(model: NBody, s: sp.Spheres, t_end: float, *, t_start: float = 0.0, outp
     warns (once) with the time interval and step where it happened.
     """
     stops = sorted({float(t) for t in outputs if t_start < t < t_end} | {float(t_end)})
-    c = init(model, s, t_start)
+    c = init(model, sp.pad(s, sp.slots_for(s.n)), t_start)
     e0 = energy(c)
     removed = 0.0
     escaped: list = []

@@ -94,6 +94,39 @@ def radius_from_mass(m, rho):
     return (3.0 * np.asarray(m) / (4.0 * np.pi * np.asarray(rho))) ** (1.0 / 3.0)
 
 
+SLOTS_MIN = 64  # the smallest slot count
+SLOTS_STEPS_PER_DOUBLING = 4  # slot counts grow by 2^(1/4): at most 19 % empty slots beyond the fill
+
+
+def slots_for(n: int) -> int:
+    """The slot count that holds ``n`` bodies: the next of a fixed ladder 64 x 2^(k/4), rounded up to a
+    multiple of 8.  Every compiled program of the N-body phase is specialised to its slot count; a
+    ladder shared by every run lets runs of similar size (the members of a sweep) and the compactions
+    of one run reuse the programs instead of compiling one per body count."""
+    if n <= SLOTS_MIN:
+        return SLOTS_MIN
+    k = int(np.ceil(SLOTS_STEPS_PER_DOUBLING * np.log2(n / SLOTS_MIN) - 1e-9))
+    size = int(-(-SLOTS_MIN * 2.0 ** (k / SLOTS_STEPS_PER_DOUBLING) // 8) * 8)
+    return max(size, -(-n // 8) * 8)
+
+
+def pad(s: Spheres, n: int) -> Spheres:
+    """``s`` with empty slots appended up to ``n`` (dead: zero mass and radius, not alive, origin -1),
+    placed on the last body so that no bounding box grows."""
+    extra = n - s.n
+    if extra < 0:
+        raise ValueError(f"spheres: cannot pad {s.n} bodies to {n} slots")
+    if extra == 0:
+        return s
+
+    def grow(a, fill):
+        return jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(fill, a.dtype), (extra,) + a.shape[1:])])
+
+    last = s.x[-1] if s.n else jnp.zeros(3, s.x.dtype)
+    return Spheres(x=grow(s.x, last), v=grow(s.v, 0.0), m=grow(s.m, 0.0), r=grow(s.r, 0.0), w=grow(s.w, 0.0),
+                   alive=grow(s.alive, False), aside=grow(s.aside, False), origin=grow(s.origin, -1))
+
+
 def select(s: Spheres, keep) -> Spheres:
     """The bodies where ``keep`` (host-side compaction between compiled segments)."""
     keep = np.asarray(keep, bool)
