@@ -200,10 +200,12 @@ else:
 # ## The command line
 #
 # The same sweep, with the experiment sized at the steepest member, sharded over every device
-# (`--devices N` for fewer), writing `ensemble.csv`, `ensemble.json` and `ensemble.png`:
+# (`--devices N` for fewer), writing `ensemble.csv`, `ensemble.json` and `ensemble.png`
+# (`--phase experiment`; without it `jaxsph ensemble` runs whole impacts, notebook 05):
 #
 # ```
-# jaxsph ensemble --preset seed-1km --particles 200 --angles 0,15,30,45,60,75 --end-time 0.25 --out DIR
+# jaxsph ensemble --preset seed-1km --particles 200 --angles 0,15,30,45,60,75 \
+#     --phase experiment --end-time 0.25 --out DIR
 # ```
 #
 # `--speeds 4000,5000,6000` adds a speed axis (every angle × every speed). To try the sharding
