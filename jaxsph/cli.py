@@ -208,6 +208,9 @@ def _calibrate(args) -> int:
     return 0
 
 
+DEFAULT_ANGLES = "0,15,30,45,60,75"  # deg; jaxsph ensemble's angles when none are given
+
+
 def _ensemble(args) -> int:
     from jaxsph.impact import config, sweep
 
@@ -216,7 +219,8 @@ def _ensemble(args) -> int:
         given = [f for f, v in (("CONFIG", args.config), ("--preset", args.preset), ("--out", args.out),
                                 ("--particles", args.particles), ("--speeds", args.speeds), ("--seeds", args.seeds),
                                 ("--end-time", args.end_time), ("--nbody-end-time", args.nbody_end_time),
-                                ("--sfd-diameters", args.sfd_diameters)) if v is not None]
+                                ("--sfd-diameters", args.sfd_diameters), ("--angles", args.angles),
+                                ("--phase", args.phase), ("--devices", args.devices)) if v is not None]
         if given:
             raise config.ConfigError(f"--resume DIR takes no {', '.join(given)}: the sweep's own config.toml and "
                                      f"sweep.json define it")
@@ -226,16 +230,17 @@ def _ensemble(args) -> int:
         if not args.out:
             raise config.ConfigError("give --out DIR (or --resume DIR)")
         cfg, text = _config_text(args)
-        angles = _floats(args.angles, "--angles")
+        angles = _floats(args.angles or DEFAULT_ANGLES, "--angles")
         speeds = _floats(args.speeds, "--speeds") if args.speeds else None
-        if args.phase == "experiment":
+        phase = args.phase or "all"
+        if phase == "experiment":
             return _ensemble_experiment(args, cfg, angles, speeds)
         if args.end_time is not None or args.devices is not None:
             raise config.ConfigError("--end-time and --devices apply to --phase experiment; members of --phase "
-                                     f"{args.phase} end at their own auto end (set [run] end_time in the config)")
+                                     f"{phase} end at their own auto end (set [run] end_time in the config)")
         diameters = _floats(args.sfd_diameters, "--sfd-diameters") if args.sfd_diameters else None
         res = sweep.sweep(text, args.out, angles=angles, speeds=speeds,
-                          seeds=1 if args.seeds is None else args.seeds, phase=args.phase, diameters=diameters,
+                          seeds=1 if args.seeds is None else args.seeds, phase=phase, diameters=diameters,
                           nbody_end_time=args.nbody_end_time, progress=not args.quiet)
         out = args.out
     print(json.dumps({"out": out, "members": len(res["rows"]), "wall_s": res["wall_s"],
@@ -405,12 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
     en.add_argument("config", nargs="?", help="run config (TOML)")
     en.add_argument("--preset", help="a built-in preset instead of a config")
     en.add_argument("--particles", type=int, help="with --preset: target particle count")
-    en.add_argument("--angles", default="0,15,30,45,60,75", help="impact angles [deg], comma-separated")
+    en.add_argument("--angles", help=f"impact angles [deg], comma-separated (default {DEFAULT_ANGLES})")
     en.add_argument("--speeds", help="impact speeds [m/s], comma-separated (default: the config's); the sweep "
                                      "is every angle x speed x seed")
     en.add_argument("--seeds", type=int, help="number of flaw realisations per (angle, speed): seeds run.seed, "
                                               "run.seed + 1, ... (default 1)")
-    en.add_argument("--phase", choices=["all", "sph", "experiment"], default="all",
+    en.add_argument("--phase", choices=["all", "sph", "experiment"],
                     help="all: the whole chain (default); sph: the fragmentation phase to its auto end; "
                          "experiment: the vmapped differentiable experiment to --end-time")
     en.add_argument("--nbody-end-time", type=float, dest="nbody_end_time",

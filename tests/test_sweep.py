@@ -126,6 +126,8 @@ def test_cli_bad_input_names_the_flag(tmp_path, capsys):
         (["--phase", "sph", "--nbody-end-time", "5"], "--nbody-end-time applies to --phase all"),
         (["--sfd-diameters", "0,10"], "--sfd-diameters"),
         (["--phase", "experiment"], "--phase experiment: give --end-time"),
+        (["--coordinator", "127.0.0.1:1"], "--num-processes, --process-id: give --coordinator"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id = 2"),
     ]
     for extra, message in cases:
         out = tmp_path / f"o{len(message)}"
@@ -140,8 +142,8 @@ def test_cli_bad_input_names_the_flag(tmp_path, capsys):
     assert "not an empty directory" in capsys.readouterr().err and (busy / "keep.txt").read_text() == "mine"
     assert _cli("ensemble", "--resume", tmp_path / "nowhere", "--quiet") == 2
     assert "sweep.json missing" in capsys.readouterr().err
-    assert _cli("ensemble", "--resume", busy, "--seeds", "2") == 2
-    assert "--resume DIR takes no --seeds" in capsys.readouterr().err
+    assert _cli("ensemble", "--resume", busy, "--seeds", "2", "--angles", "15") == 2
+    assert "--resume DIR takes no --seeds, --angles" in capsys.readouterr().err
 
 
 def _rows(path):
