@@ -127,12 +127,18 @@ def grid(angles: Sequence[float], speeds: Sequence[float], seeds: Sequence[int])
 
 def member_text(base_text: str, m: Member) -> str:
     """The member's config: the base config with ``[impact] angle, speed`` and ``[run] seed`` set."""
-    raw = tomllib.loads(base_text)
-    if not raw.get("impact"):
+    if not tomllib.loads(base_text).get("impact"):
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
-    raw["impact"] = dict(raw["impact"], angle=m.angle, speed=m.speed)
-    raw["run"] = dict(raw.get("run", {}), seed=m.seed)
-    return _config.to_text(raw, f"ensemble {m.describe()}")
+    return _set_keys(base_text, {"impact": {"angle": m.angle, "speed": m.speed}, "run": {"seed": m.seed}},
+                     f"ensemble {m.describe()}")
+
+
+def _set_keys(text: str, tables: dict, title: str = "") -> str:
+    """The config ``text`` with the keys of ``tables`` ({table: {key: value}}) set, as commented TOML."""
+    raw = tomllib.loads(text)
+    for table, keys in tables.items():
+        raw[table] = dict(raw.get(table, {}), **keys)
+    return _config.to_text(raw, title)
 
 
 # -- the member's outcome ----------------------------------------------------------------------------
@@ -228,9 +234,7 @@ def sweep(text: str, out_dir: str, *, angles, speeds=None, seeds: int = 1, phase
             raise SweepError("--nbody-end-time applies to --phase all (the N-body phase)")
         if not nbody_end_time > 0:
             raise SweepError(f"--nbody-end-time = {nbody_end_time!r}: must be > 0 (s)")
-        raw = tomllib.loads(text)
-        raw["reaccumulation"] = dict(raw.get("reaccumulation", {}), end_time=float(nbody_end_time))
-        text = _config.to_text(raw)
+        text = _set_keys(text, {"reaccumulation": {"end_time": float(nbody_end_time)}})
     cfg = _config.loads(text)
     if cfg.impact is None:
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
@@ -294,8 +298,6 @@ def _run(text: str, spec: dict, out_dir: str, progress: bool) -> dict:
             try:
                 row = _run_member(text, m, out_dir, phase, diameters, progress)
             except Exception as exc:  # a member's failure must not take the finished members with it
-                if isinstance(exc, (KeyboardInterrupt, SystemExit)):
-                    raise
                 msg = f"{m.describe()} in {_member_dir(out_dir, m)}: {type(exc).__name__}: {exc}"
                 say(f"[{k + 1}/{len(todo)}] FAILED: {msg}")
                 failed.append(msg)
