@@ -28,6 +28,7 @@ from jaxsph.fit.calibrate import calibrate
 from jaxsph.fit.ensemble import sweep as ensemble
 from jaxsph.fit.experiment import Experiment, make_experiment
 from jaxsph.fit.qstar import find_qstar
+from jaxsph.formats import convert_file, read_ss, write_ss, write_xdmf
 from jaxsph.impact.config import Config, load as load_config, preset
 from jaxsph.impact.model import plan
 from jaxsph.impact.pipeline import impact as run_impact, reaccumulate_file
@@ -47,6 +48,7 @@ from jaxsph.state import ParticleState, make_state
 
 __all__ = ["__version__", "G_SI", "Adaptive", "Config", "ConfigError", "CubicSpline", "Experiment", "FixedSteps",
            "MaterialSet", "NBody", "ParticleState", "Solid", "Spheres", "analyze_run", "analyze_snapshot",
-           "calibrate", "ensemble", "find_qstar", "friends_of_friends", "load_config", "make_experiment",
-           "make_state", "make_stepper", "material", "plan", "preset", "read_snapshot", "reaccumulate_file",
-           "resume_sweep", "run", "run_impact", "simulate", "sweep_impacts", "write_snapshot"]
+           "calibrate", "convert_file", "ensemble", "find_qstar", "friends_of_friends", "load_config", "make_experiment",
+           "make_state", "make_stepper", "material", "plan", "preset", "read_snapshot", "read_ss",
+           "reaccumulate_file", "resume_sweep", "run", "run_impact", "simulate", "sweep_impacts", "write_snapshot",
+           "write_ss", "write_xdmf"]

@@ -10,6 +10,8 @@
     jaxsph run --preset seed-1km --out DIR [--particles N] [--analyze]
     jaxsph run --resume DIR [CONFIG.toml]      continue a run from its last snapshot
     jaxsph preset seed-1km > my.toml           a preset as a complete, commented config
+    jaxsph reaccumulate FILE.ss --out DIR      the N-body phase from a pkdgrav .ss file (or NAME.handoff.h5)
+    jaxsph convert IN OUT                      HDF5 <-> pkdgrav .ss <-> CSV; DIR DIR/NAME.xdmf rewrites the XDMF
     jaxsph analyze DIR [--time T]              fragments.csv, summary.json and PNG figures
     jaxsph calibrate CONFIG.toml --out DIR     fit parameters to reference observables (optax)
     jaxsph calibrate --resume DIR              continue an interrupted calibration
@@ -164,8 +166,16 @@ def _reaccumulate(args) -> int:
     from jaxsph.impact import config, pipeline
 
     cfg, text = (config.load(args.config) if args.config else (None, None))
-    out = pipeline.reaccumulate_file(args.snapshot, args.out, cfg, text, progress=not args.quiet)
+    out = pipeline.reaccumulate_file(args.snapshot, args.out, cfg, text, progress=not args.quiet,
+                                     end_time=args.end_time)
     print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+def _convert(args) -> int:
+    from jaxsph.formats import convert
+
+    print(json.dumps(convert.convert(args.input, args.output, overwrite=args.force), indent=2, default=float))
     return 0
 
 
@@ -365,12 +375,27 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--quiet", action="store_true", help="no progress lines on stderr (run.log still gets them)")
     im.set_defaults(func=_impact)
 
-    ra = sub.add_parser("reaccumulate", help="rerun the N-body phase alone from a handoff (sphere) snapshot")
-    ra.add_argument("snapshot", help="NAME.handoff.h5 (or any sphere snapshot)")
+    ra = sub.add_parser("reaccumulate", help="the N-body phase alone from a handoff (sphere) snapshot or a pkdgrav "
+                                             ".ss file")
+    ra.add_argument("snapshot", help="NAME.handoff.h5 (or any sphere snapshot), or FILE.ss (pkdgrav)")
     ra.add_argument("--out", metavar="DIR", required=True, help="new output directory")
-    ra.add_argument("--config", help="CONFIG.toml whose [reaccumulation] to use (default: the snapshot's own)")
+    ra.add_argument("--config", help="CONFIG.toml whose [run] and [reaccumulation] to use (default: the snapshot's "
+                                     "own; for a .ss file, the defaults)")
+    ra.add_argument("--nbody-end-time", type=float, dest="end_time",
+                    help="length of the N-body phase [s] (default: the config's reaccumulation.end_time)")
     ra.add_argument("--quiet", action="store_true")
     ra.set_defaults(func=_reaccumulate)
+
+    cv = sub.add_parser("convert", help="between jaxsph HDF5, pkdgrav .ss and CSV; DIR DIR/NAME.xdmf rewrites a "
+                                        "run's XDMF",
+                        description="IN -> OUT by their kinds: particle snapshot -> .csv; sphere snapshot (handoff, "
+                                    "N-body) -> .ss/.csv; .ss -> .h5/.csv; sphere .csv -> .h5/.ss; particle .csv -> "
+                                    ".h5; run directory -> DIR/NAME.xdmf.  SI units except .ss (pkdgrav's G = 1: AU, "
+                                    "solar mass, yr/2pi).  README.md, \"Formats\".")
+    cv.add_argument("input", help="a .h5 snapshot, a .ss file, a .csv table or a run directory")
+    cv.add_argument("output", help="the file to write (.csv, .ss, .h5, or DIR/NAME.xdmf)")
+    cv.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
+    cv.set_defaults(func=_convert)
 
     pr = sub.add_parser("preset", help="print a preset as a complete, commented TOML config")
     pr.add_argument("name", help="seed-1km, qstar-1km or seed-100km")

@@ -1,4 +1,4 @@
-"""HDF5 snapshots with miluphcuda's dataset names (its src/io.cu; README.md, "Snapshots (HDF5)").
+"""HDF5 snapshots with miluphcuda's dataset names (its src/io.cu; README.md, "Formats").
 
 Schema (one file per output, SI units, arrays (N, ...) in particle order of
 the state, gzip-compressed):
@@ -17,6 +17,7 @@ the state, gzip-compressed):
     /active             (N,)    bool      False for padding particles (jaxsph only)
     /deviatoric_stress  (N, 9)  Pa        solids only, row-major S[a][b]
     /DIM_root_of_damage_tensile (N,)      solids with fracture: d = D^(1/3)
+    /damage             (N,)      float64 the damage D itself (jaxsph; what the XDMF shows)
     /number_of_activated_flaws  (N,)      largest number of flaws active so far
     /maximum_number_of_flaws    (N,) int  flaws the particle holds
     /activation_thresholds      (N, F)    activation strains, +inf in unused slots
@@ -43,6 +44,7 @@ root attribute ``kind = "spheres"``, SI units, one row per body:
     /alive              (N,)    bool      False: merged into another body
     /aside              (N,)    bool      set aside as escaping (drifts in a straight line)
     /origin             (N,)    int       SPH particle (or handoff fragment) the body started as
+    /colour             (N,)    int       optional: pkdgrav colour, kept from an imported .ss file
 
 Attributes: ``time`` (s, the run's clock: the handoff time plus the N-body
 time), ``step``, ``code``, ``version``, ``config``, ``units``, ``kind``;
@@ -51,6 +53,7 @@ a handoff file adds ``source`` (the SPH snapshot) and ``handoff`` (JSON).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import glob
@@ -149,6 +152,38 @@ def snapshots(out_dir: str, name: str | None = None) -> list[str]:
                   key=lambda p: int(SNAPSHOT_NAME.search(p).group(1)))
 
 
+class SnapshotError(OSError):
+    """A snapshot that cannot be read: truncated (a disk filled up, a copy cut short), not HDF5, or missing
+    datasets.  The message names the file."""
+
+
+@contextlib.contextmanager
+def open_h5(path: str):
+    """``h5py.File(path, "r")`` whose errors, opening or reading, name the file (h5py's own do not)."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise SnapshotError(f"{path}: not a readable HDF5 file ({e}); truncated or not HDF5?") from None
+    try:
+        with f:
+            yield f
+    except (OSError, RuntimeError, KeyError) as e:
+        raise SnapshotError(f"{path}: reading failed ({type(e).__name__}: {e}); truncated?") from None
+
+
+def last_readable(paths: list[str]) -> tuple[str, list[str]]:
+    """The last of ``paths`` (snapshots in output order) whose every dataset reads, and the messages of
+    the later ones that do not (newest first); :class:`SnapshotError` if none reads."""
+    skipped = []
+    for path in reversed(paths):
+        try:
+            read_arrays(path)
+            return path, skipped
+        except (SnapshotError, ValueError) as e:
+            skipped.append(str(e))
+    raise SnapshotError(f"none of the {len(paths)} snapshots reads; the last: {skipped[0] if skipped else '-'}")
+
+
 def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, config: str = "",
                    extra: dict | None = None, attrs: dict | None = None) -> str:
     """Write ``state`` atomically to ``path``; ``extra`` maps dataset names to arrays."""
@@ -174,6 +209,7 @@ def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, 
             put("deviatoric_stress", np.asarray(state.S).reshape(state.n, 9))
         if state.damage is not None:
             put("DIM_root_of_damage_tensile", state.damage)
+            put("damage", damage_of(state.damage))
         if state.n_flaws is not None:
             put("maximum_number_of_flaws", np.asarray(state.n_flaws, np.int32))
             put("number_of_activated_flaws", state.n_active)
@@ -195,7 +231,7 @@ def write_snapshot(path: str, state: ParticleState, t: float, step: int = 0, *, 
 
 def read_snapshot(path: str) -> tuple[ParticleState, dict]:
     """Read a snapshot back into a state; returns (state, attrs)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         missing = [k for k in REQUIRED if k not in f]
         if missing:
             raise ValueError(f"snapshot {path}: missing datasets {missing} (need {list(REQUIRED)})")
@@ -229,14 +265,14 @@ def damage_of(source):
 
 def read_snapshot_time(path: str) -> float:
     """The ``time`` attribute of a snapshot [s] (without reading the particles)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         return float(f.attrs["time"])
 
 
 def read_arrays(path: str) -> tuple[dict, dict]:
     """Every dataset of a snapshot as numpy arrays in the file's precision, and the attrs
     (no JAX state: what analysis scripts want)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         missing = [k for k in REQUIRED if k not in f]
         if missing:
             raise ValueError(f"snapshot {path}: missing datasets {missing} (need {list(REQUIRED)})")
@@ -247,7 +283,7 @@ def read_arrays(path: str) -> tuple[dict, dict]:
 
 def read_dataset(path: str, name: str) -> np.ndarray:
     """One dataset of a snapshot (e.g. ``"body"``, ``"p"``) as a numpy array."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         if name not in f:
             raise ValueError(f"snapshot {path}: no dataset /{name}; has {sorted(f.keys())}")
         return np.asarray(f[name][...])

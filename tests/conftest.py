@@ -24,3 +24,49 @@ def _release_compiled_code():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+XDMF_SCHEMA = os.path.join(os.path.dirname(__file__), "data", "xdmf3-subset.xsd")
+
+
+def _check_xdmf(path):
+    """Validate an XDMF file (jaxsph.formats.xdmf) against tests/data/xdmf3-subset.xsd, check that every HDF5
+    reference names an existing dataset of the stated shape, number type and precision, and read every grid
+    back with meshio (where it installs); returns [(time, points, point_data)] per grid."""
+    import h5py
+    import numpy as np
+
+    etree = pytest.importorskip("lxml.etree")
+    schema = etree.XMLSchema(etree.parse(XDMF_SCHEMA))
+    doc = etree.parse(path)
+    assert schema.validate(doc), f"{path}: {schema.error_log}"
+    here = os.path.dirname(path)
+    kinds = {"Float": "f", "Int": "i", "UInt": "u"}
+    for item in doc.iter("DataItem"):
+        if item.get("Format") != "HDF":
+            continue
+        file, name = item.text.strip().split(":", 1)
+        with h5py.File(os.path.join(here, file), "r") as f:
+            assert name in f, f"{path}: {file}:{name} does not exist"
+            ds = f[name]
+            assert " ".join(map(str, ds.shape)) == item.get("Dimensions"), (file, name)
+            assert ds.dtype.kind == kinds[item.get("NumberType")], (file, name, ds.dtype)
+            assert ds.dtype.itemsize == int(item.get("Precision")), (file, name, ds.dtype)
+    meshio = pytest.importorskip("meshio")
+    from meshio.xdmf.time_series import TimeSeriesReader
+
+    out = []
+    with TimeSeriesReader(path) as reader:
+        for k, grid in enumerate(reader.collection):
+            reader.mesh_grid = grid  # each snapshot is its own point set (the particle count changes)
+            points, cells = reader.read_points_cells()
+            assert cells[0].type == "vertex" and np.array_equal(cells[0].data.ravel(), np.arange(len(points)))
+            t, point_data, _ = reader.read_data(k)
+            out.append((t, points, point_data))
+    assert meshio is not None
+    return out
+
+
+@pytest.fixture
+def check_xdmf():
+    return _check_xdmf

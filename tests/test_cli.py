@@ -50,7 +50,7 @@ def test_unwritable_output_is_a_clear_error(tmp_path):
     assert "error" in res.stderr.lower()
 
 
-def test_verify_bar_writes_the_solid_datasets(tmp_path):
+def test_verify_bar_writes_the_solid_datasets(tmp_path, check_xdmf):
     out = tmp_path / "bar"
     res = subprocess.run([sys.executable, "-m", "jaxsph.cli", "verify", "bar", "--out", str(out), "--quiet"],
                          capture_output=True, text=True)
@@ -66,3 +66,5 @@ def test_verify_bar_writes_the_solid_datasets(tmp_path):
             assert f[name].shape == (n,), name
         assert f["activation_thresholds"].shape == (n, 40)
         assert f["DIM_root_of_damage_tensile"][...].max() > 0
+    grids = check_xdmf(str(out / "bar.xdmf"))  # ParaView/VisIt, as for every run directory
+    assert len(grids) == 2 and grids[-1][2]["damage"].max() > 0

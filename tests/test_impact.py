@@ -132,13 +132,30 @@ def test_run_outputs(small_run):
     assert "Q/Q*_D" in log and "output t = 0.015" in log and "step" in log
 
 
+def test_run_writes_an_xdmf_over_its_snapshots(small_run, check_xdmf):
+    cfg_path, out = small_run
+    grids = check_xdmf(str(out / "small.xdmf"))
+    assert [g[0] for g in grids] == pytest.approx([0.0, 0.005, 0.01, 0.015])
+    a, _ = io.read_arrays(str(out / "small.0003.h5"))
+    t, points, data = grids[-1]
+    np.testing.assert_array_equal(points, a["x"])
+    np.testing.assert_array_equal(data["damage"], a["DIM_root_of_damage_tensile"].astype(np.float64) ** 3)
+    np.testing.assert_array_equal(data["body_id"], a["body"])
+    assert data["deviatoric_stress"].shape == (len(points), 9)
+
+
 def test_resume_equals_uninterrupted(small_run, tmp_path):
+    # the last snapshot truncated (a full disk, a copy cut short) and the one before missing: the run
+    # resumes from the last readable one, says so, and ends as the uninterrupted run
     cfg_path, out = small_run
     cut = tmp_path / "cut"
     shutil.copytree(out, cut)
-    os.remove(cut / "small.0003.h5")
+    whole = (cut / "small.0003.h5").read_bytes()
+    (cut / "small.0003.h5").write_bytes(whole[:len(whole) // 2])
     os.remove(cut / "small.0002.h5")
     assert cli.main(["run", "--resume", str(cut), str(cfg_path), "--quiet"]) == 0
+    log = (cut / "run.log").read_text()
+    assert "small.0003.h5" in log and "resuming from the last readable snapshot, small.0001.h5" in log
     a, _ = io.read_arrays(str(out / "small.0003.h5"))
     b, _ = io.read_arrays(str(cut / "small.0003.h5"))
     for k in ("x", "v", "rho", "e", "sml", "deviatoric_stress", "DIM_root_of_damage_tensile"):
@@ -180,6 +197,19 @@ def test_analyze_run(small_run, tmp_path):
     last = io.snapshots(str(d))[-1]
     res = analysis.analyze_snapshot(last, **impact_model.snapshot_inputs(last))
     assert res["fragments"].mass.sum() == pytest.approx(res["total_mass"], rel=1e-12)
+
+
+def test_analyze_falls_back_from_a_truncated_last_snapshot(small_run, tmp_path, caplog):
+    cfg_path, out = small_run
+    d = tmp_path / "a"
+    shutil.copytree(out, d)
+    whole = (d / "small.0003.h5").read_bytes()
+    (d / "small.0003.h5").write_bytes(whole[:len(whole) // 3])
+    with caplog.at_level("WARNING", logger="jaxsph"):
+        assert cli.main(["analyze", str(d), "--no-plots"]) == 0
+    assert "small.0003.h5" in caplog.text and "using the last readable snapshot, small.0002.h5" in caplog.text
+    s = json.loads((d / "summary.json").read_text())
+    assert s["time"] == pytest.approx(0.01)
 
 
 # -- fragments --------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ import jaxsph
 
 ROOT = Path(jaxsph.__file__).parent
 # floor of each package (the top-level modules are the ground floor, cli the roof)
-FLOORS = {"": 0, "materials": 1, "sph": 2, "gravity": 2, "solids": 3, "post": 4, "nbody": 5, "impact": 6,
+FLOORS = {"": 0, "materials": 1, "sph": 2, "gravity": 2, "solids": 3, "post": 4, "nbody": 5, "formats": 5.5, "impact": 6,
           "verify": 6, "fit": 7, "cli": 8}
 
 

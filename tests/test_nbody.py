@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsph import cli
+from jaxsph import cli, io
 from jaxsph.nbody import collisions as col, handoff
 from jaxsph.impact import config
 from jaxsph import gravity
@@ -346,7 +346,7 @@ output_times = [50.0]
 
 # slow: 94 s on 2 cores (SPH, handoff and N-body compiled twice); the default run stays under ~15 minutes, .ci/run runs it
 @pytest.mark.slow
-def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys):
+def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys, check_xdmf):
     out = str(tmp_path / "run")
     cfgp = tmp_path / "tiny.toml"
     cfgp.write_text(SMALL_IMPACT)
@@ -361,6 +361,12 @@ def test_impact_pipeline_end_to_end_and_rerun_from_the_handoff(tmp_path, capsys)
     assert fattrs["time"] == pytest.approx(attrs["time"] + 200.0)
     np.testing.assert_allclose(float(jnp.sum(fin.m)), float(jnp.sum(h.m)), rtol=1e-13)
     assert "M_LR_ls2012" in json.load(open(os.path.join(out, "outcome.json")))
+    # one XDMF over both phases: the SPH particles, then the N-body spheres (issue 19)
+    grids = check_xdmf(os.path.join(out, "tiny.xdmf"))
+    n_sph = len(io.snapshots(out, "tiny"))
+    assert len(grids) == n_sph + 2 and "smoothing_length" in grids[n_sph - 1][2] and "radius" in grids[n_sph][2]
+    assert grids[-1][0] == pytest.approx(fattrs["time"])
+    np.testing.assert_array_equal(grids[-1][2]["radius"], np.asarray(fin.r))
     again = str(tmp_path / "again")
     assert cli.main(["reaccumulate", os.path.join(out, "tiny.handoff.h5"), "--out", again, "--quiet"]) == 0
     capsys.readouterr()

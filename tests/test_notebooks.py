@@ -43,8 +43,14 @@ def test_every_notebook_is_listed():
     assert sorted(f for f in os.listdir(NB_DIR) if f.endswith(".py")) == sorted(NOTEBOOKS)
 
 
+# Notebook 04 runs ~15 min (three crack-growth laws, five horizons each): with it, the clean-clone CI
+# took 89.9 of its 90 minutes on 2026-12-20, so it runs with the campaign tests, by hand.
+_EXECUTED = [pytest.param(n, marks=pytest.mark.campaign) if n == "04_gradient_horizon.py" else n
+             for n in NOTEBOOKS]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", NOTEBOOKS)
+@pytest.mark.parametrize("name", _EXECUTED)
 def test_notebook_executes(name, tmp_path):
     pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

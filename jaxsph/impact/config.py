@@ -122,7 +122,16 @@ BODY = {
     "spin": Key([0.0, 0.0, 0.0], "rad/s", "angular-velocity vector of a rigid rotation", vec3, (list,)),
     "hydrostatic": Key(False, "", "start in hydrostatic equilibrium under self-gravity (a sphere's overburden "
                        "pressure, densities from the EOS; needs physics.gravity)", None, (bool,)),
+    "source": Key(None, "", "an HDF5 initial condition with miluphcuda's dataset names (x, v, m, rho, sml, e, "
+                  "material_type; sml is miluphcuda's support, h = sml/2) or a jaxsph snapshot: the body's particles "
+                  "as they are, instead of shape/radius/particles; path relative to the working directory",
+                  lambda v: None if v else "must be a non-empty path", (str,)),
+    "source_materials": Key(None, "", "with source: the material of each material_type of the file, in order "
+                            "(default: material for every particle)",
+                            lambda v: None if v and all(isinstance(n, str) and n for n in v)
+                            else "must be a non-empty list of material names", (list,)),
 }
+SOURCE_EXCLUDES = ("radius", "semi_axes", "particles", "spacing", "jitter", "hydrostatic")
 
 IMPACT = {
     "target": Key("target", "", "name of the target body"),
@@ -259,6 +268,19 @@ def validate(raw: dict) -> Config:
     for i, b in enumerate(bodies):
         where = f"bodies[{i}]"
         body = check_table(b, BODY, where, required=("name", "material"))
+        if body["source"] is not None:
+            given = [k for k in SOURCE_EXCLUDES + ("shape", "lattice") if k in b]
+            if given:
+                raise ConfigError(f"{where}: source = {body['source']!r} gives the particles; {given} do not apply")
+            names_ = body["source_materials"] or [body["material"]]
+            for n in names_:
+                if n not in _materials.available() and n not in cfg["materials"]:
+                    raise ConfigError(f"{where}.source_materials: unknown material {n!r}; available: "
+                                      f"{_materials.available()} and {sorted(cfg['materials'])}")
+            cfg["bodies"].append(body)
+            continue
+        if body["source_materials"] is not None:
+            raise ConfigError(f"{where}.source_materials applies to a body with source = \"file.h5\"")
         if body["shape"] == "sphere" and (body["radius"] is None or body["semi_axes"] is not None):
             raise ConfigError(f"{where}: a sphere needs radius (m) and no semi_axes")
         if body["shape"] == "ellipsoid" and (body["semi_axes"] is None or body["radius"] is not None):
@@ -285,12 +307,15 @@ def validate(raw: dict) -> Config:
         for role in ("target", "projectile"):
             if imp[role] not in names:
                 raise ConfigError(f"impact.{role} = {imp[role]!r}: no body of that name; bodies: {names}")
+            if cfg["bodies"][names.index(imp[role])]["source"] is not None:
+                raise ConfigError(f"impact.{role} = {imp[role]!r}: a body read from a source file keeps its "
+                                  f"own positions and velocities; [impact] places generated bodies only")
         if imp["target"] == imp["projectile"]:
             raise ConfigError("impact: target and projectile must be different bodies")
         cfg["impact"] = imp
     for i, b in enumerate(cfg["bodies"]):
         is_proj = cfg["impact"] is not None and b["name"] == cfg["impact"]["projectile"]
-        if b["particles"] is None and b["spacing"] is None and not is_proj:
+        if b["particles"] is None and b["spacing"] is None and not is_proj and b["source"] is None:
             raise ConfigError(f"bodies[{i}]: give particles or spacing")
     target = cfg["impact"]["target"] if cfg["impact"] is not None else names[0]
     spin = cfg["bodies"][names.index(target)]["spin"]
@@ -304,6 +329,16 @@ def validate(raw: dict) -> Config:
                   bodies=tuple(freeze(BodyConfig, b) for b in cfg["bodies"]),
                   impact=None if cfg["impact"] is None else freeze(ImpactConfig, cfg["impact"]),
                   reaccumulation=freeze(Reaccumulation, cfg["reaccumulation"]))
+
+
+def nbody_defaults() -> Config:
+    """A config of the N-body phase alone, every [run] and [reaccumulation] key at its default and no
+    bodies (for an N-body start from a file that records no config: a pkdgrav .ss file)."""
+    run = check_table({}, RUN, "run")
+    return Config(run=freeze(Run, run, settle=freeze(Settle, check_table({}, SETTLE, "run.settle")),
+                             stabilisation=freeze(Stabilisation, check_table({}, STABILISATION, "run.stabilisation"))),
+                  physics=freeze(Physics, check_table({}, PHYSICS, "physics")), materials={}, bodies=(),
+                  impact=None, reaccumulation=freeze(Reaccumulation, check_table({}, REACCUMULATION, "reaccumulation")))
 
 
 def loads(text: str) -> Config:

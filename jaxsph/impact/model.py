@@ -33,8 +33,9 @@ from jaxsph.sph.equations import (ArtificialConductivity, ArtificialStress, Bals
 def materials_of(cfg: Config) -> MaterialSet:
     names = []
     for b in cfg.bodies:
-        if b.material not in names:
-            names.append(b.material)
+        for n in (b.material, *(b.source_materials or ())):
+            if n not in names:
+                names.append(n)
     return MaterialSet(tuple(material(n, **cfg.materials.get(n, {})) for n in names))
 
 
@@ -42,6 +43,10 @@ def bodies_of(cfg: Config) -> tuple[list[Body], Impact | None]:
     imp = cfg.impact
     bodies = []
     for b in cfg.bodies:
+        if b.source is not None:
+            bodies.append(Body.from_source(b.name, b.material, b.source, b.source_materials,
+                                           offset=tuple(b.position), velocity=tuple(b.velocity), spin=tuple(b.spin)))
+            continue
         radius = b.radius if b.shape == "sphere" else None
         axes = tuple(b.semi_axes) if b.shape == "ellipsoid" else None
         bodies.append(Body(name=b.name, material=b.material, radius=radius, semi_axes=axes,
@@ -192,7 +197,7 @@ def run_inputs(out_dir: str) -> dict:
     snaps = io.snapshots(out_dir)
     if not snaps:
         raise FileNotFoundError(f"{out_dir!r}: no snapshots (NAME.NNNN.h5) to analyse")
-    return snapshot_inputs(snaps[-1])
+    return snapshot_inputs(io.last_readable(snaps)[0])
 
 
 def snapshot_inputs(path: str) -> dict:

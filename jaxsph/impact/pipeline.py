@@ -6,6 +6,7 @@ Run directory (beside the fragmentation phase's files, see :mod:`jaxsph.impact.r
     NAME.handoff.h5        the spheres at the handoff (rerun the N-body phase alone with
                            ``jaxsph reaccumulate DIR/NAME.handoff.h5 --out OTHER``)
     NAME.nbody.NNNN.h5     sphere snapshots at the N-body outputs (every body, aside ones too)
+    NAME.xdmf              the XDMF over both phases' snapshots (ParaView/VisIt), rewritten after each
     nbody.csv              one row per N-body output (reaccumulation.DIAGNOSTICS)
     bodies.csv             the final bodies, largest first
     outcome.json           M_LR/M_tot, M_LF/M_tot, number of bodies, Q/Q*_D, the Leinhardt &
@@ -20,6 +21,7 @@ Run directory (beside the fragmentation phase's files, see :mod:`jaxsph.impact.r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -37,6 +39,7 @@ from jaxsph.nbody import handoff
 
 from jaxsph.nbody import reaccumulation as ra
 from jaxsph import io
+from jaxsph.formats import pkdgrav, xdmf
 from jaxsph.logs import log_to, logger
 from jaxsph.impact import model as _model, runner
 from jaxsph.nbody import spheres as sp
@@ -90,6 +93,7 @@ def _reaccumulate(cfg, text, s, t0, out_dir, name, target_radius):
         s_all = sp.make_spheres(fb["x"], fb["v"], fb["m"], fb["r"], fb["w"], aside=fb["aside"], origin=fb["origin"])
         sp.write_spheres(os.path.join(out_dir, f"{name}.nbody.{index[0]:04d}.h5"), s_all, t0 + t, row["step"],
                          config=text)
+        xdmf.write_run(out_dir, name)
         index[0] += 1
         rows.append(dict(row, t_run=t0 + row["t"]))
         io.write_csv(os.path.join(out_dir, "nbody.csv"), rows, list(rows[0]))
@@ -248,35 +252,54 @@ def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots
 
 
 def reaccumulate_file(handoff_path: str, out_dir: str, cfg: Config | None = None, text: str | None = None, *,
-                      progress: bool = True, plots: bool = True) -> dict:
-    """Rerun the N-body phase alone from a handoff (or any sphere) snapshot."""
-    import h5py
+                      progress: bool = True, plots: bool = True, end_time: float | None = None) -> dict:
+    """Rerun the N-body phase alone from a handoff (or any sphere) snapshot, or start it from a pkdgrav
+    ``.ss`` file.
 
-    with h5py.File(handoff_path, "r") as f:
-        missing = [k for k in sp.SPHERES_REQUIRED if k not in f]
-        if missing:
-            raise ValueError(f"sphere snapshot {handoff_path}: missing datasets {missing} (need "
-                             f"{list(sp.SPHERES_REQUIRED)}; has {sorted(f.keys())})")
-        stored = f.attrs.get("config", "")
-    stored = stored.decode() if isinstance(stored, bytes) else stored
-    if cfg is None:
-        if not stored:
-            raise ValueError(f"{handoff_path}: no config attribute; give a CONFIG.toml")
-        text = stored
-        cfg = _config.loads(text)
-    # precision first: the spheres are read into the run's dtype
-    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
-    s, attrs = sp.read_spheres(handoff_path)
+    The [run] precision and name and the [reaccumulation] settings come from ``cfg`` or, for a sphere
+    snapshot, from the config it carries.  A ``.ss`` file records no config and no impact: without
+    ``cfg`` the defaults of [run] and [reaccumulation] apply, and the outcome has no Q/Q*_D or Durda
+    reference unless ``cfg`` describes the impact."""
+    if handoff_path.lower().endswith(".ss"):
+        if cfg is None:
+            text = ""
+            cfg = _config.nbody_defaults()
+        jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
+        s, info = pkdgrav.read_ss(handoff_path)
+        attrs = {"time": info["time"]}
+    else:
+        with io.open_h5(handoff_path) as f:
+            missing = [k for k in sp.SPHERES_REQUIRED if k not in f]
+            if missing:
+                raise ValueError(f"sphere snapshot {handoff_path}: missing datasets {missing} (need "
+                                 f"{list(sp.SPHERES_REQUIRED)}; has {sorted(f.keys())})")
+            stored = f.attrs.get("config", "")
+        stored = stored.decode() if isinstance(stored, bytes) else stored
+        if cfg is None:
+            if not stored:
+                raise ValueError(f"{handoff_path}: no config attribute; give a CONFIG.toml")
+            text = stored
+            cfg = _config.loads(text)
+        # precision first: the spheres are read into the run's dtype
+        jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
+        s, attrs = sp.read_spheres(handoff_path)
+    if end_time is not None:
+        if not (end_time > 0 and math.isfinite(end_time)):
+            raise _config.ConfigError(f"--nbody-end-time = {end_time!r}: must be > 0 (s)")
+        cfg = dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation, end_time=float(end_time)))
     if os.path.exists(out_dir) and os.listdir(out_dir):
         raise runner.RunError(f"output directory {out_dir!r} is not empty")
     os.makedirs(out_dir, exist_ok=True)
-    p = _model.plan(cfg, text)
-    R = target_radius(p)
+    if cfg.bodies:
+        p = _model.plan(cfg, text)
+        R, energetics_, impact_ = target_radius(p), p.energetics, cfg.impact
+    else:
+        R, energetics_, impact_ = None, None, None
     t0 = float(attrs.get("time", 0.0))
     res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, cfg.run.name, target_radius=R, progress=progress)
     extra = {"nbody_wall_s": ninfo["wall_s"], "nbody_steps": ninfo["steps"], "source": handoff_path}
     if attrs.get("handoff"):  # the handoff's own record (vapour left out there still counts in M_tot)
         h = attrs["handoff"]
         extra["handoff"] = json.loads(h.decode() if isinstance(h, bytes) else h)
-    return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg.impact,
-                   target_diameter=2 * R, extra=extra)
+    return outcome(ra.final_bodies(res), energetics_, out_dir, t=t0 + res.t, plots=plots, impact=impact_,
+                   target_diameter=None if R is None else 2 * R, extra=extra)

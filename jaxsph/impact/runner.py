@@ -7,6 +7,8 @@ Output directory layout (all written by this module)::
     DIR/NAME.NNNN.h5         snapshots (jaxsph.io schema) at t = 0 and every output time,
                              written atomically; attrs carry time, step, config, version and
                              the cell-list capacities (so a resumed run compiles the same program)
+    DIR/NAME.xdmf            XDMF over the snapshots for ParaView/VisIt (jaxsph.formats.xdmf),
+                             rewritten after each; NAME-xdmf.h5 holds its polyvertex connectivity
     DIR/diagnostics.csv      one row per output: conservation and damage diagnostics
     DIR/run.log              progress lines and messages
 
@@ -45,6 +47,7 @@ import jax
 import numpy as np
 
 from jaxsph import __version__, io
+from jaxsph.formats import xdmf
 from jaxsph.logs import Progress, log_to, logger as log
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
@@ -172,7 +175,13 @@ def _stored_config(cfg: Config | None, out_dir: str) -> tuple[Config, str]:
 
 
 def _resumed(out_dir: str, name: str, diag_path: str) -> _Start:
-    last = io.snapshots(out_dir, name)[-1]
+    snaps = io.snapshots(out_dir, name)
+    if not snaps:
+        raise RunError(f"--resume {out_dir!r}: no snapshots {name}.NNNN.h5 to resume from")
+    last, unreadable = io.last_readable(snaps)
+    for msg in unreadable:
+        log.warning(f"resume: {msg}; resuming from the last readable snapshot, {os.path.basename(last)} "
+                    f"(the later outputs are computed again and overwrite it)")
     state, attrs = io.read_snapshot(last)
     t0, step0 = float(attrs["time"]), int(attrs["step"])
     spec = _spec_from_attr(attrs["cell_list_spec"]) if "cell_list_spec" in attrs else None
@@ -264,6 +273,7 @@ def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, re
         path = os.path.join(out_dir, f"{name}.{index:04d}.h5")
         io.write_snapshot(path, state, t, step, config=text, extra=extra,
                           attrs={"cell_list_spec": _spec_attr(spec), "dt": dt})
+        xdmf.write_run(out_dir, name)
         index += 1
         return path
 

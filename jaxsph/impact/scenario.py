@@ -23,8 +23,10 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from jaxsph.formats.miluphcuda import read_initial_conditions
 from jaxsph.solids import fracture, solid
 from jaxsph.impact import hydrostatic
 from jaxsph import lattice
@@ -53,24 +55,53 @@ class Body:
     velocity: tuple = (0.0, 0.0, 0.0)
     spin: tuple = (0.0, 0.0, 0.0)
     hydrostatic: bool = False
+    source: str | None = None  # an initial-condition file (jaxsph.formats.miluphcuda): the particles as given
+    source_materials: tuple | None = None  # material name per material_type of the source file
+    source_extent: tuple | None = None  # (volume [m^3], bounding radius [m], particles) of the source's particles
+
+    @classmethod
+    def from_source(cls, name: str, material: str, path: str, source_materials=None, *, offset=(0.0, 0.0, 0.0),
+                    velocity=(0.0, 0.0, 0.0), spin=(0.0, 0.0, 0.0)) -> "Body":
+        """A body whose particles are those of the initial-condition file ``path``; its ``position`` is the
+        file's centre of mass plus ``offset`` [m], ``velocity`` [m/s] and ``spin`` [rad/s] are added to the
+        file's velocities."""
+        arr = read_initial_conditions(path)
+        com = (arr["m"][:, None] * arr["x"]).sum(0) / arr["m"].sum()
+        extent = (float(np.sum(arr["m"] / arr["rho"])), float(np.max(np.linalg.norm(arr["x"] - com, axis=1))),
+                  int(len(arr["m"])))
+        return cls(name=name, material=material, position=tuple(com + np.asarray(offset, np.float64)),
+                   velocity=tuple(velocity), spin=tuple(spin), source=path,
+                   source_materials=None if source_materials is None else tuple(source_materials),
+                   source_extent=extent)
 
     @property
     def axes(self) -> np.ndarray:
+        if self.source is not None:
+            return np.full(3, self.equivalent_radius)
         return np.asarray(self.semi_axes if self.semi_axes is not None else (self.radius,) * 3, np.float64)
 
     @property
     def volume(self) -> float:
+        """[m^3]; of a source body, the sum of its particles' m/rho."""
+        if self.source is not None:
+            return self.source_extent[0]
         return float(4.0 / 3.0 * math.pi * np.prod(self.axes))
 
     @property
     def bounding_radius(self) -> float:
+        if self.source is not None:
+            return self.source_extent[1]
         return float(np.max(self.axes))
 
     @property
     def equivalent_radius(self) -> float:
+        if self.source is not None:
+            return float((3.0 * self.volume / (4.0 * math.pi)) ** (1.0 / 3.0))
         return float(np.prod(self.axes) ** (1.0 / 3.0))
 
     def check(self, where: str = "body") -> None:
+        if self.source is not None:
+            return  # read and checked by from_source
         if (self.radius is None) == (self.semi_axes is None):
             raise ValueError(f"{where}: give exactly one of radius or semi_axes")
         if np.any(~np.isfinite(self.axes)) or np.any(self.axes <= 0):
@@ -90,6 +121,8 @@ class Body:
                              f"not semi_axes")
 
     def lattice_spacing(self) -> float:
+        if self.source is not None:  # the mean interparticle distance
+            return float((self.volume / self.source_extent[2]) ** (1.0 / 3.0))
         if self.spacing is not None:
             return float(self.spacing)
         return lattice.spacing_for_count(self.volume, int(self.particles), self.lattice)
@@ -115,6 +148,10 @@ class Impact:
 
 
 def _points(body: Body, key) -> np.ndarray:
+    if body.source is not None:  # relative to the body's position (the file's centre of mass)
+        arr = read_initial_conditions(body.source)
+        com = (arr["m"][:, None] * arr["x"]).sum(0) / arr["m"].sum()
+        return arr["x"] - com
     a = body.lattice_spacing()
     pts = lattice.fill_ellipsoid(body.axes, a, body.lattice)
     if len(pts) == 0:
@@ -152,6 +189,39 @@ def check_overlaps(bodies: list[Body]) -> None:
                                  f"{a.bounding_radius:.4g} + {b.bounding_radius:.4g} m")
 
 
+def _source_materials(b: Body, material_type: np.ndarray, names: list) -> np.ndarray:
+    """The run's material index of every particle of a source body (its file's material_type mapped through
+    ``source_materials``, or ``material`` for all)."""
+    if b.source_materials is None:
+        kinds = np.unique(material_type)
+        if len(kinds) > 1:
+            raise ValueError(f"body {b.name!r}: {b.source} holds material_type {kinds.tolist()}; give source_materials "
+                             f"= [name for each] (material = {b.material!r} applies to a single-material file)")
+        return np.full(len(material_type), names.index(b.material), np.int32)
+    if material_type.min() < 0 or material_type.max() >= len(b.source_materials):
+        raise ValueError(f"body {b.name!r}: {b.source} has material_type {int(material_type.min())} .. "
+                         f"{int(material_type.max())}, source_materials names {len(b.source_materials)}")
+    return np.asarray([names.index(b.source_materials[k]) for k in material_type], np.int32)
+
+
+def _with_given(state: ParticleState, given: dict) -> ParticleState:
+    """``state`` with the deviatoric stress and damage that source files give, at their particles."""
+    if not given:
+        return state
+    out = {}
+    if "S" in given and state.S is not None:
+        S = np.array(state.S)
+        for start, a in given["S"]:
+            S[start:start + len(a)] = a
+        out["S"] = jnp.asarray(S, state.S.dtype)
+    if "damage" in given and state.damage is not None:
+        d = np.array(state.damage)
+        for start, a in given["damage"]:
+            d[start:start + len(a)] = a
+        out["damage"] = jnp.asarray(d, state.damage.dtype)
+    return dataclasses.replace(state, **out)
+
+
 @dataclasses.dataclass
 class Scene:
     """What :func:`build` returns: the state, the body id of each particle and the bodies as placed."""
@@ -169,8 +239,9 @@ def build(bodies: list[Body], materials: MaterialSet, key: jax.Array, *, impact:
     names = [m.name for m in materials.materials]
     for i, b in enumerate(bodies):
         b.check(f"bodies[{i}]")
-        if b.material not in names:
-            raise ValueError(f"bodies[{i}].material = {b.material!r}: not among the run's materials {names}")
+        for n in (b.material, *(b.source_materials or ())):
+            if n not in names:
+                raise ValueError(f"bodies[{i}].material = {n!r}: not among the run's materials {names}")
     if len({b.name for b in bodies}) != len(bodies):
         raise ValueError(f"body names must be unique, got {[b.name for b in bodies]}")
     if impact is not None:
@@ -183,11 +254,25 @@ def build(bodies: list[Body], materials: MaterialSet, key: jax.Array, *, impact:
     if impact is not None:
         bodies = place_impact(bodies, impact, max(hs))
     check_overlaps(bodies)
-    x, v, m, rho, h, mat, body = [], [], [], [], [], [], []
+    x, v, m, rho, h, mat, body, u, given = [], [], [], [], [], [], [], [], {}
     for i, (b, p) in enumerate(zip(bodies, pts)):
         n = len(p)
         x.append(p + np.asarray(b.position))
+        if b.source is not None:
+            arr = read_initial_conditions(b.source)
+            v.append(arr["v"] + np.asarray(b.velocity) + np.cross(np.asarray(b.spin, np.float64), p))
+            m.append(arr["m"])
+            rho.append(arr["rho"])
+            h.append(arr["h"])
+            u.append(arr["e"])
+            mat.append(_source_materials(b, arr["material_type"], names))
+            body.append(np.full(n, i, np.int32))
+            for k in ("S", "damage"):
+                if k in arr:
+                    given.setdefault(k, []).append((sum(len(q) for q in pts[:i]), arr[k]))
+            continue
         v.append(np.asarray(b.velocity) + np.cross(np.asarray(b.spin, np.float64), p))
+        u.append(np.zeros(n))
         m.append(np.full(n, masses[i]))
         if b.hydrostatic:
             eos = materials.materials[names.index(b.material)].eos
@@ -203,9 +288,10 @@ def build(bodies: list[Body], materials: MaterialSet, key: jax.Array, *, impact:
         x = x - (m[:, None] * x).sum(0) / M
         v = v - (m[:, None] * v).sum(0) / M
     body = np.concatenate(body)
-    state = solid.prepare(make_state(x, v, m, np.concatenate(rho), 0.0, np.concatenate(h), np.concatenate(mat),
-                                     dtype=dtype))
+    state = solid.prepare(make_state(x, v, m, np.concatenate(rho), np.concatenate(u), np.concatenate(h),
+                                     np.concatenate(mat), dtype=dtype))
     if any(mm.fracture for mm in materials.materials):
         state = fracture.assign_flaws(state, keys[-1], materials, max_flaws=max_flaws, body=body)
+    state = _with_given(state, given)
     spacing = {b.name: b.lattice_spacing() for b in bodies}
     return Scene(state=state, body=body, bodies=bodies, materials=materials, spacing=spacing)

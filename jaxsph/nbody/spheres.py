@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
-import h5py
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -157,12 +156,14 @@ def kinetic_energy(s: Spheres, mask=None) -> Float[Array, ""]:
 SPHERES_REQUIRED = ("x", "v", "m", "radius")
 
 
-def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", attrs: dict | None = None) -> str:
-    """Write a :class:`jaxsph.nbody.spheres.Spheres` atomically (schema in :mod:`jaxsph.io`'s docstring)."""
+def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", attrs: dict | None = None,
+                  extra: dict | None = None) -> str:
+    """Write a :class:`jaxsph.nbody.spheres.Spheres` atomically (schema in :mod:`jaxsph.io`'s docstring);
+    ``extra`` maps further dataset names to arrays (one row per body)."""
 
     def fill(f):
         for name, a in (("x", s.x), ("v", s.v), ("m", s.m), ("radius", s.r), ("spin", s.w),
-                        ("alive", s.alive), ("aside", s.aside), ("origin", s.origin)):
+                        ("alive", s.alive), ("aside", s.aside), ("origin", s.origin), *(extra or {}).items()):
             f.create_dataset(name, data=np.asarray(a), compression="gzip", compression_opts=4)
         f.attrs.update({"time": float(t), "step": int(step), "code": "jaxsph", "version": __version__,
                         "config": config, "units": "SI", "kind": "spheres"})
@@ -174,7 +175,7 @@ def write_spheres(path: str, s, t: float, step: int = 0, *, config: str = "", at
 
 def read_spheres(path: str, dtype=None):
     """Read a sphere snapshot: (Spheres, attrs).  Missing fields or bad values raise ValueError."""
-    with h5py.File(path, "r") as f:
+    with io.open_h5(path) as f:
         missing = [k for k in SPHERES_REQUIRED if k not in f]
         if missing:
             raise ValueError(f"sphere snapshot {path}: missing datasets {missing} (need {list(SPHERES_REQUIRED)}; "

@@ -24,6 +24,7 @@ import numpy as np
 
 from jaxsph.post import energetics, fragments as fr
 from jaxsph import io
+from jaxsph.logs import logger
 from jaxsph.materials.library import MaterialSet
 from jaxsph.plotting import pyplot, save_figure
 
@@ -116,9 +117,14 @@ def analyze_run(out_dir: str, materials: MaterialSet, *, eta: float, target: str
     snaps = io.snapshots(out_dir)
     if not snaps:
         raise FileNotFoundError(f"{out_dir!r}: no snapshots (NAME.NNNN.h5) to analyse")
-    if snapshot is None and time is not None:
-        times = [float(io.read_snapshot_time(s)) for s in snaps]
-        snapshot = snaps[int(np.argmin(np.abs(np.asarray(times) - time)))]
+    if snapshot is None:
+        last, unreadable = io.last_readable(snaps)
+        for msg in unreadable:
+            logger.warning(f"analyze: {msg}; using the last readable snapshot, {os.path.basename(last)}")
+        snaps = snaps[:snaps.index(last) + 1]
+        if time is not None:
+            times = [float(io.read_snapshot_time(s)) for s in snaps]
+            snapshot = snaps[int(np.argmin(np.abs(np.asarray(times) - time)))]
     path = snapshot or snaps[-1]
     info = _run_info(out_dir)
     en = info.get("energetics") or {}

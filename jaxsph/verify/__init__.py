@@ -13,6 +13,8 @@ import os
 import numpy as np
 
 from jaxsph.sph.integrate import make_stepper
+from jaxsph import io
+from jaxsph.formats import xdmf
 from jaxsph.io import SnapshotWriter
 from jaxsph.sph.simulate import simulate
 from jaxsph.plotting import pyplot, save_figure
@@ -28,6 +30,8 @@ def _run(model, state, t_end, out_dir, name, integrator, progress, n_outputs=2):
 
 def _finish(out_dir, name, result, fig):
     if out_dir:
+        if io.snapshots(out_dir, name):  # for ParaView/VisIt, as every run directory
+            xdmf.write_run(out_dir, name)
         save_figure(fig, os.path.join(out_dir, f"{name}.png"))
         with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
             json.dump(result, f, indent=2)
