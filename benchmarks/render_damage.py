@@ -24,17 +24,9 @@ import numpy as np
 def particle_grids(xdmf_path: str):
     """[(time [s], points (N, 3) [m], point data)] of every particle grid of a jaxsph XDMF file (the
     fragmentation phase; sphere grids have a radius instead of a smoothing length)."""
-    from meshio.xdmf.time_series import TimeSeriesReader
+    from jaxsph.formats import xdmf
 
-    out = []
-    with TimeSeriesReader(xdmf_path) as reader:
-        for k, grid in enumerate(reader.collection):
-            names = {a.get("Name") for a in grid if a.tag == "Attribute"}
-            if "damage" in names and "smoothing_length" in names:
-                reader.mesh_grid = grid
-                points, _ = reader.read_points_cells()
-                t, data, _ = reader.read_data(k)
-                out.append((t, points, data))
+    out = [g for g in xdmf.read_grids(xdmf_path) if "damage" in g[2] and "smoothing_length" in g[2]]
     if not out:
         raise SystemExit(f"{xdmf_path}: no particle grid with a damage attribute")
     return out

@@ -52,18 +52,14 @@ def _check_xdmf(path):
             assert " ".join(map(str, ds.shape)) == item.get("Dimensions"), (file, name)
             assert ds.dtype.kind == kinds[item.get("NumberType")], (file, name, ds.dtype)
             assert ds.dtype.itemsize == int(item.get("Precision")), (file, name, ds.dtype)
-    meshio = pytest.importorskip("meshio")
-    from meshio.xdmf.time_series import TimeSeriesReader
+            if name.startswith("polyvertex/"):  # the connectivity: every point its own vertex
+                assert np.array_equal(ds[...], np.arange(ds.shape[0])), (file, name)
+    pytest.importorskip("meshio")
+    from jaxsph.formats import xdmf
 
-    out = []
-    with TimeSeriesReader(path) as reader:
-        for k, grid in enumerate(reader.collection):
-            reader.mesh_grid = grid  # each snapshot is its own point set (the particle count changes)
-            points, cells = reader.read_points_cells()
-            assert cells[0].type == "vertex" and np.array_equal(cells[0].data.ravel(), np.arange(len(points)))
-            t, point_data, _ = reader.read_data(k)
-            out.append((t, points, point_data))
-    assert meshio is not None
+    out = xdmf.read_grids(path)  # meshio's parser, grid by grid
+    for t, points, data in out:
+        assert points.ndim == 2 and points.shape[1] == 3 and all(len(a) == len(points) for a in data.values())
     return out
 
 

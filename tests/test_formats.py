@@ -86,6 +86,8 @@ def test_ss_round_trip_keeps_every_field(tmp_path):
     ("magic", r"unknown .ss magic number 7"),
     ("nan", r"record 1 \(org_idx 4\): non-finite pos"),
     ("mass", r"record 0 \(org_idx 17\): mass = -1.0"),
+    ("pkdgrav3", r"fits a 24-byte header \(PKDGRAV3's ssio.h"),
+    ("aggregate", r"record 1: org_idx = -3 marks a member of a pkdgrav aggregate"),
 ])
 def test_bad_ss_files_name_the_file_and_the_record(case, match, tmp_path):
     path = tmp_path / f"{case}.ss"
@@ -95,8 +97,12 @@ def test_bad_ss_files_name_the_file_and_the_record(case, match, tmp_path):
         good[1] = (2e-12, 3e-8, float("nan"), 0.5, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 3, 4)
     if case == "mass":
         good[0] = (-1.0,) + good[0][1:]
+    if case == "aggregate":
+        good[1] = good[1][:-1] + (-3,)
     _pack_ss(path, 0.0, good, magic={"reduced": -10101, "magic": 7}.get(case, -1))
     data = path.read_bytes()
+    if case == "pkdgrav3":  # time, n_data, n_planets = 0, dEcoll: 24 bytes
+        path.write_bytes(struct.pack(">diid", 0.0, 2, 0, 0.0) + data[16:])
     if case == "truncated":
         path.write_bytes(data[:16 + 96 + 40])
     elif case == "header":
@@ -308,6 +314,8 @@ def test_miluphcuda_initial_conditions_convert_the_smoothing_length(tmp_path):
     ({"rho": np.r_[np.full(10, 2700.0), np.nan, np.full(53, 2700.0)]}, "/rho is not finite at particle 10"),
     ({"m": np.r_[np.full(5, 1e6), 0.0, np.full(58, 1e6)]}, r"/m = 0.0 at particle 5: must be > 0"),
     ({"v": np.zeros((63, 3))}, r"/v has shape \(63, 3\), expected \(64, 3\)"),
+    ({"material_type": np.r_[np.zeros(7, np.int32), -1, np.zeros(56, np.int32)]},
+     r"/material_type = -1 at particle 7 \(miluphcuda's EOS_TYPE_IGNORE"),
 ])
 def test_bad_initial_conditions_name_the_file_and_dataset(over, match, tmp_path):
     _miluphcuda_file(tmp_path / "ic.h5", **over)
@@ -386,3 +394,33 @@ def test_jaxsph_run_takes_a_miluphcuda_file_as_a_body(tmp_path, check_xdmf):
     np.testing.assert_array_equal(a["sml"], np.full(200, 30.0))
     grids = check_xdmf(str(out / "ic.xdmf"))
     assert [g[0] for g in grids] == pytest.approx([0.0, 0.002])
+
+
+def test_vtk_xdmf_reader_reads_both_phases(tmp_path):
+    """VTK's XDMF reader (ParaView's "Xdmf Reader", in the vtk wheel) reads every step, the attributes
+    changing from particles to spheres at the handoff.  vtk is not in the test extra (a 140 MB wheel):
+    the test runs where it is installed."""
+    pytest.importorskip("vtkmodules.vtkIOXdmf2")
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline
+    from vtkmodules.vtkIOXdmf2 import vtkXdmfReader
+
+    st = [_particle_snapshot(tmp_path / f"v.{k:04d}.h5", t=0.5 * k, seed=k) for k in range(2)]
+    s = _spheres(6)
+    sp.write_spheres(str(tmp_path / "v.nbody.0000.h5"), s, 10.5)
+    path = xdmf.write_run(str(tmp_path))[0]
+    reader = vtkXdmfReader()
+    reader.SetFileName(path)
+    reader.UpdateInformation()
+    times = reader.GetOutputInformation(0).Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
+    assert list(times) == pytest.approx([0.0, 0.5, 10.5])
+    for t, want in zip(times, [*st, s]):
+        reader.UpdateTimeStep(t)
+        out = reader.GetOutputDataObject(0)
+        pd = out.GetPointData()
+        np.testing.assert_array_equal(vtk_to_numpy(out.GetPoints().GetData()), np.asarray(want.x))
+        if t < 10:
+            np.testing.assert_array_equal(vtk_to_numpy(pd.GetArray("damage")), np.asarray(want.damage) ** 3)
+            assert vtk_to_numpy(pd.GetArray("deviatoric_stress")).shape == (want.n, 9)
+        else:
+            np.testing.assert_array_equal(vtk_to_numpy(pd.GetArray("radius")), np.asarray(want.r))

@@ -9,8 +9,11 @@ body material's Weibull k and m with the run's seed.
 
 Smoothing length: miluphcuda's ``sml`` is the kernel's support radius (W = 0 beyond r = sml); jaxsph's
 h is the textbook one with support 2h, so h = sml / 2.  A file written by jaxsph (root attribute
-``code = "jaxsph"``) already holds h and is read unchanged.  Units: SI; a file whose root attribute
-``units`` says otherwise is refused.  Only 3-D files are accepted.
+``code = "jaxsph"``) already holds h and is read unchanged.  Units: miluphcuda writes none and is
+unit-agnostic (G is a parameter, SI by default); jaxsph assumes SI, and refuses a file whose root
+attribute ``units`` says otherwise.  Only 3-D files are accepted.  (jaxsph's own snapshots use
+miluphcuda's names but not every convention: its ``/maximum_number_of_flaws`` is per particle and its
+``/activation_thresholds`` are padded with +inf, miluphcuda's with -1; none of these is read here.)
 """
 
 from __future__ import annotations
@@ -73,6 +76,11 @@ def read_initial_conditions(path: str) -> dict:
     out["h"] = arr["sml"].astype(np.float64) * (1.0 if jaxsph_file else 0.5)
     out["e"] = arr["e"].astype(np.float64) if "e" in arr else np.zeros(n)
     out["material_type"] = arr["material_type"].astype(np.int64) if "material_type" in arr else np.zeros(n, np.int64)
+    if np.any(out["material_type"] < 0):
+        i = int(np.argmax(out["material_type"] < 0))
+        raise InitialConditionError(f"{path}: /material_type = {int(out['material_type'][i])} at particle {i} "
+                                    f"(miluphcuda's EOS_TYPE_IGNORE, a particle it leaves out): remove such "
+                                    f"particles from the file")
     if "deviatoric_stress" in arr:
         out["S"] = arr["deviatoric_stress"].astype(np.float64).reshape(n, 3, 3)
     if "DIM_root_of_damage_tensile" in arr:

@@ -10,12 +10,14 @@ Units are pkdgrav's G = 1 system: length 1 AU, mass 1 solar mass, time 1 yr/2π 
 G M_sun = 1 AU^3 (yr/2π)^-2); velocities AU per (yr/2π), spin rad per (yr/2π).  jaxsph converts with
 the IAU 2012 astronomical unit and the IAU nominal solar mass parameter GM_sun, and takes the mass
 unit as GM_sun / G with jaxsph's own G (:data:`jaxsph.constants.G_SI`), so a body's orbit is the same
-in both codes to rounding.  pkdgrav builds define M_SUN and AU in their own headers; a file from one
-of them converts to kg with that build's mass unit, which may differ from this one in the fourth
-digit — the dynamics (in G = 1 units) do not.
+in both codes to rounding; the time unit sqrt(AU^3/GM_sun) is then the Gaussian year / 2π.  pkdgrav's
+own tools define their constants in their headers (``ss.h``: the sidereal year, G = 6.6743e-11; older
+tools M_SUN = 1.9891e30 kg): a file from them converts to kg and s with units that differ from these
+by 5e-5 to 3e-4 in mass and 1.5e-6 in time — the dynamics in G = 1 units do not differ.
 
-Only standard records are read; pkdgrav's reduced (single-precision, magic -10101) files are
-refused with a message.  Colours: pkdgrav's convention (3 = green, "planetesimal"), kept on import
+Only standard records under the 16-byte header are read; pkdgrav's reduced (single-precision,
+magic -10101) files, PKDGRAV3's longer headers (24 or 32 bytes) and members of aggregates (negative
+``org_idx``) are refused with a message.  Colours: pkdgrav's convention (3 = green, "planetesimal"), kept on import
 and export; jaxsph writes 3 unless given colours.  ``org_idx`` is jaxsph's ``origin`` (the SPH
 particle a body started as).
 """
@@ -96,8 +98,13 @@ def read_ss(path: str, dtype=None) -> tuple[sp.Spheres, dict]:
         if magic == MAGIC_REDUCED:
             raise SSFormatError(f"{path}: a reduced (single-precision) .ss file (magic {magic}); jaxsph reads "
                                 f"standard records only (magic {MAGIC_STANDARD})")
-        if magic not in (MAGIC_STANDARD, 0):  # 0: files from before pkdgrav stored a magic number in the pad
-            raise SSFormatError(f"{path}: unknown .ss magic number {magic} in the header (standard: {MAGIC_STANDARD})")
+        if magic != MAGIC_STANDARD:
+            longer = [h for h in (24, 32) if size >= h and (size - h) % RECORD.itemsize == 0
+                      and (size - h) // RECORD.itemsize == n]
+            hint = (f"; its size fits a {longer[0]}-byte header (PKDGRAV3's ssio.h, with n_planets/dEcoll), which "
+                    f"jaxsph does not read" if longer else "")
+            raise SSFormatError(f"{path}: unknown .ss magic number {magic} in the header (standard: "
+                                f"{MAGIC_STANDARD}){hint}")
         if n < 0:
             raise SSFormatError(f"{path}: header says n_data = {n}")
         want = HEADER.itemsize + n * RECORD.itemsize
@@ -120,6 +127,10 @@ def read_ss(path: str, dtype=None) -> tuple[sp.Spheres, dict]:
             i = int(np.argmax(bad))
             raise SSFormatError(f"{path}: record {i} (org_idx {int(rec['org_idx'][i])}): non-finite {name} "
                                 f"{rec[name][i].tolist()} ({int(bad.sum())} such records)")
+    if np.any(rec["org_idx"] < 0):
+        i = int(np.argmax(rec["org_idx"] < 0))
+        raise SSFormatError(f"{path}: record {i}: org_idx = {int(rec['org_idx'][i])} marks a member of a pkdgrav "
+                            f"aggregate (AGGS builds), which jaxsph's N-body phase does not model")
     for name in ("mass", "radius"):
         bad = ~(rec[name] > 0)
         if bad.any():

@@ -85,7 +85,9 @@ def _grid(collection, path: str, desc: dict, topology_file: str) -> None:
     sets = desc["datasets"]
     n = int(sets["x"][0][0])
     spheres = desc["kind"] == "spheres"
-    g = ET.SubElement(collection, "Grid", Name=os.path.splitext(file)[0], GridType="Uniform")
+    # one grid name for every step (VisIt names its mesh from it); the snapshot is in the Information
+    g = ET.SubElement(collection, "Grid", Name=collection.get("Name"), GridType="Uniform")
+    ET.SubElement(g, "Information", Name="snapshot", Value=file)
     ET.SubElement(g, "Time", Value=repr(desc["time"]))
     top = ET.SubElement(g, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1")
     _data_item(top, topology_file, f"polyvertex/{n}", (n,), np.int64)
@@ -138,6 +140,9 @@ def _write_one(out_dir: str, name: str) -> str:
     counts = sorted({int(d["datasets"]["x"][0][0]) for _, d in entries})
     _write_topology(os.path.join(out_dir, topology_file), counts)
     root = ET.Element("Xdmf", Version="3.0")
+    # the attributes change at the handoff (particles -> spheres): without this VisIt takes the variable
+    # list of the first grid for every step
+    ET.SubElement(root, "Information", Name="TimeVaryingMetaData", Value="True")
     domain = ET.SubElement(root, "Domain")
     ET.SubElement(domain, "Information", Name="units", Value="SI (m, kg, s); damage D in [0, 1]")
     collection = ET.SubElement(domain, "Grid", Name=name, GridType="Collection", CollectionType="Temporal")
@@ -165,3 +170,35 @@ def _write_topology(path: str, counts: list[int]) -> None:
         f.attrs["about"] = "polyvertex connectivity for the XDMF file of the same name"
 
     io.atomic_h5(path, fill)
+
+
+def read_grids(path: str) -> list[tuple[float, np.ndarray, dict]]:
+    """Every grid of a jaxsph XDMF file as (time [s], points (N, 3) [m], {attribute name: array}), read
+    through meshio's XDMF parser (``pip install meshio``), so what a visualisation tool is told is what
+    comes back.  meshio's time-series reader wants one mesh for all steps and nothing beside the Domain;
+    a jaxsph file changes its point set at the handoff and carries VisIt's TimeVaryingMetaData flag, so
+    each grid is read as its own mesh."""
+    try:
+        from meshio.xdmf.time_series import TimeSeriesReader
+    except ImportError:
+        raise ImportError("reading an XDMF file back needs meshio (pip install meshio)") from None
+    import pathlib
+
+    reader = TimeSeriesReader.__new__(TimeSeriesReader)  # its __init__ refuses the Information element
+    reader.filename, reader.hdf5_files, reader.cells = pathlib.Path(path), {}, None
+    domain = ET.parse(path).getroot().find("Domain")
+    reader.domain = domain
+    reader.collection = list(domain.find("Grid"))
+    reader.num_steps = len(reader.collection)
+    out = []
+    try:
+        for k, grid in enumerate(reader.collection):
+            reader.mesh_grid = grid
+            points, cells = reader.read_points_cells()
+            t, data, _ = reader.read_data(k)
+            out.append((t, points, data))
+    finally:
+        for f in reader.hdf5_files.values():
+            f.close()
+    return out
+
