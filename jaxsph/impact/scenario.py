@@ -34,6 +34,10 @@ from jaxsph.materials.library import MaterialSet
 from jaxsph.state import ParticleState, make_state
 
 
+def _centre_of_mass(arr: dict) -> np.ndarray:
+    return (arr["m"][:, None] * arr["x"]).sum(0) / arr["m"].sum()
+
+
 @dataclasses.dataclass(frozen=True)
 class Body:
     """One body.  ``radius`` [m] for a sphere, or ``semi_axes`` [m] for an ellipsoid;
@@ -66,7 +70,7 @@ class Body:
         file's centre of mass plus ``offset`` [m], ``velocity`` [m/s] and ``spin`` [rad/s] are added to the
         file's velocities."""
         arr = read_initial_conditions(path)
-        com = (arr["m"][:, None] * arr["x"]).sum(0) / arr["m"].sum()
+        com = _centre_of_mass(arr)
         extent = (float(np.sum(arr["m"] / arr["rho"])), float(np.max(np.linalg.norm(arr["x"] - com, axis=1))),
                   int(len(arr["m"])))
         return cls(name=name, material=material, position=tuple(com + np.asarray(offset, np.float64)),
@@ -150,8 +154,7 @@ class Impact:
 def _points(body: Body, key) -> np.ndarray:
     if body.source is not None:  # relative to the body's position (the file's centre of mass)
         arr = read_initial_conditions(body.source)
-        com = (arr["m"][:, None] * arr["x"]).sum(0) / arr["m"].sum()
-        return arr["x"] - com
+        return arr["x"] - _centre_of_mass(arr)
     a = body.lattice_spacing()
     pts = lattice.fill_ellipsoid(body.axes, a, body.lattice)
     if len(pts) == 0:
