@@ -2,9 +2,10 @@
 
     python benchmarks/render_damage.py RUN_DIR [--out damage.png] [--slab 1.0]
 
-Reads ``RUN_DIR/NAME.xdmf`` (jaxsph.formats.xdmf) the way a visualisation tool does: through ParaView's
-``pvpython`` offscreen when the ``paraview`` Python module imports, otherwise through meshio's XDMF reader
-and matplotlib.  Each panel is one particle grid of the collection (``--times``; default the last, the end
+Reads ``RUN_DIR/NAME.xdmf`` (jaxsph.formats.xdmf) the way a visualisation tool does: with ParaView when
+the ``paraview`` module imports (run it under ``pvbatch``; Debian's build needs an X server:
+``xvfb-run -a pvbatch benchmarks/render_damage.py RUN_DIR``), otherwise through meshio's XDMF parser and
+matplotlib.  Each panel is one particle grid of the collection (``--times``; default the last, the end
 of the fragmentation phase): the slab |z| < ``slab`` x the median smoothing length through the impact
 plane z = 0, particles coloured by damage D (0 intact, 1 fully damaged).
 
@@ -70,16 +71,30 @@ def render(xdmf_path: str, out: str, slab: float, times) -> str:
 
 
 def render_paraview(xdmf_path: str, out: str) -> str:
-    from paraview import simple as pv  # noqa: F401  (ParaView's offscreen pvpython)
+    """The last particle step coloured by damage D, seen along z, with ParaView (run under ``pvbatch``;
+    Debian's build needs an X server: ``xvfb-run -a pvbatch benchmarks/render_damage.py RUN_DIR``)."""
+    from paraview import servermanager, simple as pv
 
     reader = pv.Xdmf3ReaderT(FileName=[xdmf_path])
-    scene = pv.GetAnimationScene()
-    scene.UpdateAnimationUsingDataTimeSteps()
-    view = pv.CreateView("RenderView", OffScreenRendering=1)
+    reader.UpdatePipelineInformation()
+    last = None
+    for t in reader.TimestepValues:  # the last step with particles (the spheres after the handoff have no D)
+        reader.UpdatePipeline(t)
+        if servermanager.Fetch(reader).GetPointData().GetArray("damage") is not None:
+            last = t
+    view = pv.CreateView("RenderView")
+    view.ViewTime = last
     display = pv.Show(reader, view)
+    display.Representation = "Points"
+    display.PointSize = 2.0
     pv.ColorBy(display, ("POINTS", "damage"))
+    lut = pv.GetColorTransferFunction("damage")
+    lut.ApplyPreset("Inferno (matplotlib)", True)
+    lut.RescaleTransferFunction(0.0, 1.0)
     display.SetScalarBarVisibility(view, True)
-    view.ViewSize = [1200, 900]
+    view.ViewSize = [1000, 800]
+    view.CameraPosition, view.CameraFocalPoint, view.CameraViewUp = [0, 0, 1], [0, 0, 0], [0, 1, 0]
+    view.ResetCamera()
     pv.SaveScreenshot(out, view)
     return out
 

@@ -424,3 +424,41 @@ def test_vtk_xdmf_reader_reads_both_phases(tmp_path):
             assert vtk_to_numpy(pd.GetArray("deviatoric_stress")).shape == (want.n, 9)
         else:
             np.testing.assert_array_equal(vtk_to_numpy(pd.GetArray("radius")), np.asarray(want.r))
+
+
+PARAVIEW_CHECK = """
+import sys
+from paraview import simple, servermanager
+reader = simple.Xdmf3ReaderT(FileName=[sys.argv[1]])
+reader.UpdatePipelineInformation()
+for t in reader.TimestepValues:
+    reader.UpdatePipeline(t)
+    data = servermanager.Fetch(reader)
+    pd = data.GetPointData()
+    names = sorted(pd.GetArrayName(i) for i in range(pd.GetNumberOfArrays()))
+    print("STEP", t, data.GetNumberOfPoints(), ",".join(names), pd.GetArray("damage").GetRange() if "damage" in names else "")
+"""
+
+
+def test_paraview_reads_both_phases(tmp_path):
+    """ParaView's own Xdmf3 reader (pvbatch, Debian's paraview and python3-paraview) reads every step with
+    the attributes of its phase; skipped where ParaView is not installed (it is not in the test extra)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("pvbatch") is None:
+        pytest.skip("ParaView (pvbatch) is not installed")
+    st = [_particle_snapshot(tmp_path / f"v.{k:04d}.h5", t=0.5 * k, seed=k) for k in range(2)]
+    sp.write_spheres(str(tmp_path / "v.nbody.0000.h5"), _spheres(6), 10.5)
+    path = xdmf.write_run(str(tmp_path))[0]
+    (tmp_path / "check.py").write_text(PARAVIEW_CHECK)
+    res = subprocess.run(["pvbatch", str(tmp_path / "check.py"), path], capture_output=True, text=True, timeout=300)
+    steps = [line.split() for line in res.stdout.splitlines() if line.startswith("STEP")]
+    assert res.returncode == 0 and len(steps) == 3, res.stdout + res.stderr
+    assert [float(s[1]) for s in steps] == pytest.approx([0.0, 0.5, 10.5])
+    assert [int(s[2]) for s in steps] == [st[0].n, st[1].n, 6]
+    assert "damage" in steps[0][3].split(",") and "deviatoric_stress" in steps[1][3].split(",")
+    assert steps[2][3].split(",") == ["mass", "origin", "radius", "spin", "velocity"]
+    d = np.asarray(st[1].damage) ** 3
+    lo, hi = (float(a.strip("(),")) for a in steps[1][4:6])
+    assert lo == pytest.approx(d.min(), rel=1e-12) and hi == pytest.approx(d.max(), rel=1e-12)

@@ -140,10 +140,10 @@ def _write_one(out_dir: str, name: str) -> str:
     counts = sorted({int(d["datasets"]["x"][0][0]) for _, d in entries})
     _write_topology(os.path.join(out_dir, topology_file), counts)
     root = ET.Element("Xdmf", Version="3.0")
-    # the attributes change at the handoff (particles -> spheres): without this VisIt takes the variable
-    # list of the first grid for every step
-    ET.SubElement(root, "Information", Name="TimeVaryingMetaData", Value="True")
     domain = ET.SubElement(root, "Domain")
+    # the attributes change at the handoff (particles -> spheres): VisIt's flag for that.  Inside the
+    # Domain, not beside it: ParaView 5.11's Xdmf3 reader aborts on an Information element under <Xdmf>
+    ET.SubElement(domain, "Information", Name="TimeVaryingMetaData", Value="True")
     ET.SubElement(domain, "Information", Name="units", Value="SI (m, kg, s); damage D in [0, 1]")
     collection = ET.SubElement(domain, "Grid", Name=name, GridType="Collection", CollectionType="Temporal")
     for path, desc in entries:
@@ -175,16 +175,15 @@ def _write_topology(path: str, counts: list[int]) -> None:
 def read_grids(path: str) -> list[tuple[float, np.ndarray, dict]]:
     """Every grid of a jaxsph XDMF file as (time [s], points (N, 3) [m], {attribute name: array}), read
     through meshio's XDMF parser (``pip install meshio``), so what a visualisation tool is told is what
-    comes back.  meshio's time-series reader wants one mesh for all steps and nothing beside the Domain;
-    a jaxsph file changes its point set at the handoff and carries VisIt's TimeVaryingMetaData flag, so
-    each grid is read as its own mesh."""
+    comes back.  meshio's time-series reader wants one mesh for all steps; a jaxsph file changes its
+    point set at the handoff, so each grid is read as its own mesh."""
     try:
         from meshio.xdmf.time_series import TimeSeriesReader
     except ImportError:
         raise ImportError("reading an XDMF file back needs meshio (pip install meshio)") from None
     import pathlib
 
-    reader = TimeSeriesReader.__new__(TimeSeriesReader)  # its __init__ refuses the Information element
+    reader = TimeSeriesReader.__new__(TimeSeriesReader)  # its __init__ takes the first grid's mesh for all
     reader.filename, reader.hdf5_files, reader.cells = pathlib.Path(path), {}, None
     domain = ET.parse(path).getroot().find("Domain")
     reader.domain = domain
