@@ -29,7 +29,6 @@ a second run of the same preset and size starts without recompiling (jaxsph.comp
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 
@@ -147,11 +146,7 @@ def _impact(args) -> int:
     if not args.out:
         raise config.ConfigError("give --out DIR")
     cfg, text = _config_text(args)
-    if args.end_time is not None:
-        if not args.end_time > 0:
-            raise config.ConfigError(f"--nbody-end-time = {args.end_time!r}: must be > 0 (s)")
-        cfg = dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation,
-                                                                          end_time=float(args.end_time)))
+    cfg = config.with_nbody_end_time(cfg, args.end_time)
     out = pipeline.impact(cfg, text, args.out, progress=not args.quiet)
     keep = ("M_LR_over_M_tot", "M_LF_over_M_tot", "bodies", "Q_over_QstarD", "M_LR_ls2012", "handoff_time_s",
             "sph_wall_s", "nbody_wall_s", "total_wall_s")

@@ -171,14 +171,15 @@ def open_h5(path: str):
         raise SnapshotError(f"{path}: reading failed ({type(e).__name__}: {e}); truncated?") from None
 
 
-def last_readable(paths: list[str]) -> tuple[str, list[str]]:
-    """The last of ``paths`` (snapshots in output order) whose every dataset reads, and the messages of
-    the later ones that do not (newest first); :class:`SnapshotError` if none reads."""
+def last_readable(paths: list[str], read=None) -> tuple[str, object, list[str]]:
+    """The last of ``paths`` (snapshots in output order) that ``read`` (default :func:`read_arrays`, which
+    reads every dataset) reads, what it returned, and the messages of the later ones that do not (newest
+    first); :class:`SnapshotError` if none reads."""
+    read = read or read_arrays
     skipped = []
     for path in reversed(paths):
         try:
-            read_arrays(path)
-            return path, skipped
+            return path, read(path), skipped
         except (SnapshotError, ValueError) as e:
             skipped.append(str(e))
     raise SnapshotError(f"none of the {len(paths)} snapshots reads; the last: {skipped[0] if skipped else '-'}")

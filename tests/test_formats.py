@@ -279,7 +279,7 @@ def test_a_truncated_snapshot_is_named_when_read(tmp_path):
     for read in (io.read_snapshot, io.read_arrays, io.read_snapshot_time):
         with pytest.raises(io.SnapshotError, match="z.0001.h5"):
             read(str(cut))
-    path, skipped = io.last_readable(io.snapshots(str(tmp_path)))
+    path, _, skipped = io.last_readable(io.snapshots(str(tmp_path)))
     assert path.endswith("z.0000.h5") and len(skipped) == 1 and "z.0001.h5" in skipped[0]
 
 
@@ -291,10 +291,7 @@ def _miluphcuda_file(path, n=64, spread=100.0, seed=3, **over):
          "rho": np.full(n, 2700.0), "e": np.zeros(n), "sml": np.full(n, 60.0),
          "material_type": np.zeros(n, np.int32)}
     d.update(over)
-    with h5py.File(path, "w") as f:
-        for k, v in d.items():
-            if v is not None:
-                f.create_dataset(k, data=v)
+    io.atomic_h5(path, lambda f: [f.create_dataset(k, data=v) for k, v in d.items() if v is not None])
     return d
 
 

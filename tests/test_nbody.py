@@ -265,12 +265,7 @@ def _write_sph(path, n=40, **over):
                material_type=np.zeros(n, np.int32), sml=np.full(n, 3.0),
                DIM_root_of_damage_tensile=np.where(np.arange(n) < n // 2, 0.0, 1.0))
     arr.update(over)
-    import h5py
-
-    with h5py.File(path, "w") as f:
-        for k, a in arr.items():
-            if a is not None:
-                f.create_dataset(k, data=a)
+    io.atomic_h5(path, lambda f: [f.create_dataset(k, data=a) for k, a in arr.items() if a is not None])
     return arr
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import tomllib
 
 from jaxsph.materials import library as _materials
@@ -329,6 +330,15 @@ def validate(raw: dict) -> Config:
                   bodies=tuple(freeze(BodyConfig, b) for b in cfg["bodies"]),
                   impact=None if cfg["impact"] is None else freeze(ImpactConfig, cfg["impact"]),
                   reaccumulation=freeze(Reaccumulation, cfg["reaccumulation"]))
+
+
+def with_nbody_end_time(cfg: Config, end_time: float | None) -> Config:
+    """``cfg`` with [reaccumulation] end_time set (the command line's --nbody-end-time); None leaves it."""
+    if end_time is None:
+        return cfg
+    if not (is_number(end_time) and math.isfinite(end_time) and end_time > 0):
+        raise ConfigError(f"--nbody-end-time = {end_time!r}: must be > 0 (s)")
+    return dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation, end_time=float(end_time)))
 
 
 def nbody_defaults() -> Config:

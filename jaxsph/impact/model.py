@@ -197,12 +197,16 @@ def run_inputs(out_dir: str) -> dict:
     snaps = io.snapshots(out_dir)
     if not snaps:
         raise FileNotFoundError(f"{out_dir!r}: no snapshots (NAME.NNNN.h5) to analyse")
-    return snapshot_inputs(io.last_readable(snaps)[0])
+    path, (_, attrs), _ = io.last_readable(snaps)
+    return _inputs_of(path, attrs)
 
 
 def snapshot_inputs(path: str) -> dict:
     """:func:`post_inputs` of the config that the snapshot at ``path`` carries (its ``config`` attribute)."""
-    attrs = io.read_arrays(path)[1]
+    return _inputs_of(path, io.read_arrays(path)[1])
+
+
+def _inputs_of(path: str, attrs: dict) -> dict:
     if not attrs.get("config"):
         raise ValueError(f"{path}: the snapshot has no config attribute; pass materials and eta explicitly")
     return post_inputs(_config.loads(attrs["config"]))

@@ -21,7 +21,6 @@ Run directory (beside the fragmentation phase's files, see :mod:`jaxsph.impact.r
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -283,10 +282,7 @@ def reaccumulate_file(handoff_path: str, out_dir: str, cfg: Config | None = None
         # precision first: the spheres are read into the run's dtype
         jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
         s, attrs = sp.read_spheres(handoff_path)
-    if end_time is not None:
-        if not (end_time > 0 and math.isfinite(end_time)):
-            raise _config.ConfigError(f"--nbody-end-time = {end_time!r}: must be > 0 (s)")
-        cfg = dataclasses.replace(cfg, reaccumulation=dataclasses.replace(cfg.reaccumulation, end_time=float(end_time)))
+    cfg = _config.with_nbody_end_time(cfg, end_time)
     if os.path.exists(out_dir) and os.listdir(out_dir):
         raise runner.RunError(f"output directory {out_dir!r} is not empty")
     os.makedirs(out_dir, exist_ok=True)

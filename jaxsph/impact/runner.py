@@ -178,11 +178,10 @@ def _resumed(out_dir: str, name: str, diag_path: str) -> _Start:
     snaps = io.snapshots(out_dir, name)
     if not snaps:
         raise RunError(f"--resume {out_dir!r}: no snapshots {name}.NNNN.h5 to resume from")
-    last, unreadable = io.last_readable(snaps)
+    last, (state, attrs), unreadable = io.last_readable(snaps, io.read_snapshot)
     for msg in unreadable:
         log.warning(f"resume: {msg}; resuming from the last readable snapshot, {os.path.basename(last)} "
                     f"(the later outputs are computed again and overwrite it)")
-    state, attrs = io.read_snapshot(last)
     t0, step0 = float(attrs["time"]), int(attrs["step"])
     spec = _spec_from_attr(attrs["cell_list_spec"]) if "cell_list_spec" in attrs else None
     with open(os.path.join(out_dir, "run.json"), encoding="utf-8") as f:

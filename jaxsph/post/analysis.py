@@ -118,7 +118,7 @@ def analyze_run(out_dir: str, materials: MaterialSet, *, eta: float, target: str
     if not snaps:
         raise FileNotFoundError(f"{out_dir!r}: no snapshots (NAME.NNNN.h5) to analyse")
     if snapshot is None:
-        last, unreadable = io.last_readable(snaps)
+        last, _, unreadable = io.last_readable(snaps)
         for msg in unreadable:
             logger.warning(f"analyze: {msg}; using the last readable snapshot, {os.path.basename(last)}")
         snaps = snaps[:snaps.index(last) + 1]
