@@ -90,6 +90,9 @@ def test_contact_candidates_are_exactly_the_pairs_that_can_touch():
         got = set(idx[i, : int(count[i])].tolist())
         assert got == set(np.flatnonzero(want[i]).tolist()), i
     assert np.asarray(count).sum() > n  # the test has pairs to find
+    # receivers walk in chunks (a speed setting): the lists must not depend on it
+    idx64, count64, _ = tree.contact_candidates(t, mo, dt, capacity=64, chunk=64)
+    assert np.array_equal(np.asarray(idx64), idx) and np.array_equal(np.asarray(count64), np.asarray(count))
 
 
 # -- collisions -------------------------------------------------------------------------------

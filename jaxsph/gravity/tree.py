@@ -313,13 +313,16 @@ def motion(tree: Tree, v: Float[Array, "n 3"], r: Float[Array, " n"]) -> Motion:
                   vsig=jnp.concatenate([lv[2] for lv in levels]), rmax=jnp.concatenate([lv[3] for lv in levels]))
 
 
-def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 256):
+def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 1024):
     """Every pair of active spheres that can come within contact during ``dt`` moving in
     straight lines (the pair lower bound |x_i - x_j| - |v_i - v_j| dt < r_i + r_j).
 
     Returns (idx (n, capacity) in particle order, padded with the particle itself;
     count (n,); overflow: some particle has more than ``capacity`` candidates -- the
     caller shortens dt).
+
+    ``chunk`` receivers walk together: 1 024 was 1.3-1.9x faster than 256 on the seed run's
+    N-body states and 2 048 2-4x slower (a 2-core CPU, BENCHMARKS.md); the lists are the same.
     """
     n = mo.n
     lanes = jnp.arange(capacity)
