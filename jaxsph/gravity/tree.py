@@ -49,6 +49,18 @@ from jaxsph.gravity.direct import _pair
 
 MORTON_BITS = 10  # per axis: int32 keys; the order only affects speed, never the result
 
+# Receivers that walk together (one vmapped while_loop), by backend.  The CPU figure is measured
+# (BENCHMARKS.md, 2026-12-21: 1 024 beat every other chunk tried, 256 to 20 480, for gravity and
+# contacts on the seed run's N-body states).  On an accelerator every iteration is a kernel over all lanes, so the walk
+# runs as one chunk; that figure is not measured (no GPU was lent).  The results do not depend on
+# the chunk for contacts; the field can differ in the last bits (XLA vectorises each width anew).
+WALK_CHUNK = {"cpu": 1024, "gpu": 1 << 17, "tpu": 1 << 17}
+
+
+def default_chunk() -> int:
+    """:data:`WALK_CHUNK` of the default JAX backend."""
+    return WALK_CHUNK.get(jax.default_backend(), WALK_CHUNK["cpu"])
+
 
 def _spread(q):
     q = q & 0x3FF
@@ -223,7 +235,7 @@ class TreeGravity(eqx.Module):
     softening: float = 1.0
     theta: float = 0.5
     bucket: int = eqx.field(static=True, default=8)
-    chunk: int = eqx.field(static=True, default=1024)
+    chunk: int = eqx.field(static=True, default_factory=default_chunk)  # WALK_CHUNK
 
     def tree(self, x, m, h, active) -> Tree:
         return build(x, m, self.softening * h, active, self.bucket)
@@ -313,7 +325,7 @@ def motion(tree: Tree, v: Float[Array, "n 3"], r: Float[Array, " n"]) -> Motion:
                   vsig=jnp.concatenate([lv[2] for lv in levels]), rmax=jnp.concatenate([lv[3] for lv in levels]))
 
 
-def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 1024):
+def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int | None = None):
     """Every pair of active spheres that can come within contact during ``dt`` moving in
     straight lines (the pair lower bound |x_i - x_j| - |v_i - v_j| dt < r_i + r_j).
 
@@ -321,8 +333,8 @@ def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 1
     count (n,); overflow: some particle has more than ``capacity`` candidates -- the
     caller shortens dt).
 
-    ``chunk`` receivers walk together: 1 024 was 1.3-1.9x faster than 256 on the seed run's
-    N-body states and 2 048 2-4x slower (a 2-core CPU, BENCHMARKS.md); the lists are the same.
+    ``chunk`` receivers walk together (default :data:`WALK_CHUNK` of the backend); the lists do
+    not depend on it.
     """
     n = mo.n
     lanes = jnp.arange(capacity)
@@ -346,5 +358,5 @@ def contact_candidates(tree: Tree, mo: Motion, dt, capacity: int, chunk: int = 1
 
         return walk(tree, visit_node, visit_slot, (jnp.full((capacity,), me, jnp.int32), jnp.int32(0)))
 
-    idx, count = _over_receivers(tree, receiver, n, chunk)
+    idx, count = _over_receivers(tree, receiver, n, default_chunk() if chunk is None else chunk)
     return idx, count, jnp.any(count > capacity)
