@@ -31,21 +31,20 @@ def main(argv=None):
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from jaxsph import io
     from jaxsph.gravity import tree as tr
     from jaxsph.impact import config as _config
     from jaxsph.impact import pipeline
     from jaxsph.nbody import reaccumulation as ra
     from jaxsph.nbody import spheres as sp
 
+    s, attrs = sp.read_spheres(args.snapshot)
     if args.config:
         cfg, _ = _config.load(args.config)
+    elif attrs.get("config"):
+        cfg = _config.loads(attrs["config"])
     else:
-        with io.open_h5(args.snapshot) as f:
-            text = f.attrs["config"]
-        cfg = _config.loads(text.decode() if isinstance(text, bytes) else text)
+        raise SystemExit(f"{args.snapshot}: no config attribute; give --config RUN/config.toml")
     model = pipeline.nbody_model(cfg.reaccumulation)
-    s, _ = sp.read_spheres(args.snapshot)
     s = sp.pad(s, sp.slots_for(s.n))
     n_act = int(s.active.sum())
     out = {"snapshot": args.snapshot, "slots": s.n, "active": n_act, "aside": int((s.alive & s.aside).sum()),
@@ -70,7 +69,8 @@ def main(argv=None):
         mo = best(f"motion_{pop}", jax.jit(lambda t, v, r: tr.motion(t, v, r)), t, s.v, s.r)
         ref = None
         for chunk in args.chunks:
-            f = jax.jit(lambda t, mo, chunk=chunk: tr.contact_candidates(t, mo, args.dt, model.capacity, chunk=chunk))
+            f = jax.jit(lambda t, mo, chunk=chunk: tr.contact_candidates(t, mo, args.dt, model.capacity,
+                                                                         chunk=chunk))
             idx, count, ovf = best(f"contacts_{pop}_chunk{chunk}", f, t, mo)
             if ref is None:
                 ref = (idx, count)

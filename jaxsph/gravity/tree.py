@@ -51,9 +51,10 @@ MORTON_BITS = 10  # per axis: int32 keys; the order only affects speed, never th
 
 # Receivers that walk together (one vmapped while_loop), by backend.  The CPU figure is measured
 # (BENCHMARKS.md, 2026-12-21: 1 024 beat every other chunk tried, 256 to 20 480, for gravity and
-# contacts on the seed run's N-body states).  On an accelerator every iteration is a kernel over all lanes, so the walk
-# runs as one chunk; that figure is not measured (no GPU was lent).  The results do not depend on
-# the chunk for contacts; the field can differ in the last bits (XLA vectorises each width anew).
+# contacts on the seed run's N-body states).  On an accelerator every iteration is a kernel over
+# all lanes, so the walk runs as one chunk; that figure is not measured (no GPU was lent).  The
+# contact lists do not depend on the chunk; the field can differ in the last bits (XLA vectorises
+# each width anew).
 WALK_CHUNK = {"cpu": 1024, "gpu": 1 << 17, "tpu": 1 << 17}
 
 
