@@ -293,25 +293,40 @@ def _ensemble_experiment(args, cfg, angles, speeds) -> int:
     return 0
 
 
+QSTAR_DEFAULTS = {"material": "basalt", "radii": "0.01,0.1,1,10,100,1000,10000", "speeds": "5000", "angle": 45.0,
+                  "particles": 2000, "projectile_particles": 30, "bracket": "0.3,3", "iterations": 4, "seed": 0}
+
+
 def _qstar(args) -> int:
     import logging
 
     import jax
 
+    from jaxsph.impact import config
     from jaxsph.fit import qstar
 
+    _join_processes(args)
     jax.config.update("jax_enable_x64", True)
     if not args.quiet:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
-    radii, speeds = _floats(args.radii, "--radii"), _floats(args.speeds, "--speeds")
-    bracket = _floats(args.bracket, "--bracket")
-    if len(bracket) != 2:
-        from jaxsph.impact import config
-
-        raise config.ConfigError(f"--bracket = {args.bracket!r}: give two numbers q_lo,q_hi")
-    res = qstar.sweep(args.material, radii, speeds, args.out, angle=args.angle, particles=args.particles,
-                      projectile_particles=args.projectile_particles, bracket=bracket, iterations=args.iterations,
-                      seed=args.seed)
+    if args.resume:
+        given = [f"--{k.replace('_', '-')}" for k in (*QSTAR_DEFAULTS, "trials_per_round", "out")
+                 if getattr(args, k) is not None]
+        if given:
+            raise config.ConfigError(f"--resume DIR takes no {', '.join(given)}: the search's own request.json "
+                                     f"defines it")
+        res = qstar.resume(args.resume)
+    else:
+        if not args.out:
+            raise config.ConfigError("give --out DIR (or --resume DIR)")
+        a = {k: d if getattr(args, k) is None else getattr(args, k) for k, d in QSTAR_DEFAULTS.items()}
+        radii, speeds = _floats(a["radii"], "--radii"), _floats(a["speeds"], "--speeds")
+        bracket = _floats(a["bracket"], "--bracket")
+        if len(bracket) != 2:
+            raise config.ConfigError(f"--bracket = {a['bracket']!r}: give two numbers q_lo,q_hi")
+        res = qstar.sweep(a["material"], radii, speeds, args.out, angle=a["angle"], particles=a["particles"],
+                          projectile_particles=a["projectile_particles"], bracket=bracket,
+                          iterations=a["iterations"], seed=a["seed"], trials_per_round=args.trials_per_round)
     print(json.dumps([{k: r[k] for k in ("radius_m", "speed_m_s", "regime", "QstarD_J_per_kg", "QstarD_ba99_J_per_kg",
                                          "ratio_to_ba99")} for r in res], indent=2))
     return 0
@@ -327,6 +342,17 @@ def _floats(text: str, flag: str) -> list[float]:
     if not vals:
         raise config.ConfigError(f"{flag}: give at least one value")
     return vals
+
+
+def _distributed_flags(parser, split: str) -> None:
+    parser.add_argument("--distributed", action="store_true",
+                        help="one process of a jax.distributed run (SLURM / Open MPI: rank and coordinator from "
+                             f"the environment); {split}, DIR must be on a shared file system")
+    parser.add_argument("--coordinator", metavar="HOST:PORT",
+                        help="jax.distributed coordinator (process 0's address)")
+    parser.add_argument("--num-processes", type=int, dest="num_processes",
+                        help="jax.distributed: number of processes")
+    parser.add_argument("--process-id", type=int, dest="process_id", help="jax.distributed: this process's rank")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -447,28 +473,32 @@ def build_parser() -> argparse.ArgumentParser:
     en.add_argument("--devices", type=int, help="--phase experiment: shard over this many devices (default: all)")
     en.add_argument("--out", help="output directory (new or empty)")
     en.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR: only unfinished members run")
-    en.add_argument("--distributed", action="store_true",
-                    help="one process of a jax.distributed run (SLURM / Open MPI: rank and coordinator from the "
-                         "environment); members are split over the processes, DIR must be on a shared file system")
-    en.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (process 0's address)")
-    en.add_argument("--num-processes", type=int, dest="num_processes", help="jax.distributed: number of processes")
-    en.add_argument("--process-id", type=int, dest="process_id", help="jax.distributed: this process's rank")
+    _distributed_flags(en, "members are split over the processes")
     en.add_argument("--quiet", action="store_true")
     en.set_defaults(func=_ensemble)
 
     qs = sub.add_parser("qstar", help="Q*_D (M_LR/M_tot = 0.5) by bisection over the projectile size, against "
                                       "Benz & Asphaug 1999", description="Q*_D by bisection (jaxsph.fit.qstar): strength "
-                                      "regime by the largest intact fragment, gravity regime by the bound mass.")
-    qs.add_argument("--material", default="basalt", help="library material with a BA99 law (basalt, ice)")
-    qs.add_argument("--radii", default="0.01,0.1,1,10,100,1000,10000", help="target radii [m], comma-separated")
-    qs.add_argument("--speeds", default="5000", help="impact speeds [m/s], comma-separated")
-    qs.add_argument("--angle", type=float, default=45.0, help="impact angle [deg] (BA99: 45)")
-    qs.add_argument("--particles", type=int, default=2000, help="target particles per trial")
-    qs.add_argument("--projectile-particles", type=int, default=30, dest="projectile_particles")
-    qs.add_argument("--bracket", default="0.3,3", help="q_lo,q_hi: the bracket of Q / Q*_D,BA99")
-    qs.add_argument("--iterations", type=int, default=4, help="bisection steps after the two bracket ends")
-    qs.add_argument("--seed", type=int, default=0, help="flaw and lattice seed")
-    qs.add_argument("--out", required=True, help="output directory")
+                                      "regime by the largest intact fragment, gravity regime by the bound mass. "
+                                      "Each round of trials is a sweep of whole impacts (DIR/vV_RR/roundNN/, "
+                                      "the layout of `jaxsph ensemble`); --resume DIR continues a killed search.")
+    d = QSTAR_DEFAULTS
+    qs.add_argument("--material", help=f"library material with a BA99 law (basalt, ice; default {d['material']})")
+    qs.add_argument("--radii", help=f"target radii [m], comma-separated (default {d['radii']})")
+    qs.add_argument("--speeds", help=f"impact speeds [m/s], comma-separated (default {d['speeds']})")
+    qs.add_argument("--angle", type=float, help=f"impact angle [deg] (default {d['angle']:g}, as BA99)")
+    qs.add_argument("--particles", type=int, help=f"target particles per trial (default {d['particles']})")
+    qs.add_argument("--projectile-particles", type=int, dest="projectile_particles",
+                    help=f"projectile particles per trial (default {d['projectile_particles']})")
+    qs.add_argument("--bracket", help=f"q_lo,q_hi: the bracket of Q / Q*_D,BA99 (default {d['bracket']})")
+    qs.add_argument("--iterations", type=int, help=f"rounds after the two bracket ends (default {d['iterations']})")
+    qs.add_argument("--trials-per-round", type=int, dest="trials_per_round",
+                    help="trials per round, equally spaced in ln q inside the bracket (default: the number of "
+                         "jax.distributed processes, so 1, bisection, in one process)")
+    qs.add_argument("--seed", type=int, help=f"flaw and lattice seed (default {d['seed']})")
+    qs.add_argument("--out", help="output directory (new or empty)")
+    qs.add_argument("--resume", metavar="DIR", help="continue the search in DIR: finished trials are read back")
+    _distributed_flags(qs, "each round's trials are split over the processes")
     qs.add_argument("--quiet", action="store_true")
     qs.set_defaults(func=_qstar)
 

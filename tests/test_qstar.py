@@ -1,9 +1,17 @@
-"""jaxsph qstar: the bisection, the regime rule, trial sizes and bad input (no impact is run here)."""
+"""jaxsph qstar: the bisection and its rounds, the regime rule, trial sizes and bad input (no impact is run
+in the default set); slow: a real search killed and resumed, and one split over two processes."""
 
+import json
 import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
 
 import pytest
 
+from jaxsph import cli, io
 from jaxsph.impact import config
 from jaxsph.post import energetics
 from jaxsph.materials import library as materials
@@ -27,35 +35,88 @@ def test_trial_projectile_gives_the_asked_energy(q):
     config.validate(raw)  # a valid run config
 
 
+def _fake_trials(monkeypatch, m_lr, *, radii=None):
+    """Trials that run nothing: each member's config is written (as the sweep would) and ``m_lr(q,
+    R_target)`` is its measured M_LR/M_tot; returns the list of (round directory, q) seen, in order."""
+    import os
+    import tomllib
+
+    from jaxsph.impact import sweep
+
+    seen = []
+
+    def run_member(text, m, out_dir, phase, diameters, progress):
+        mdir = sweep.member_dir(out_dir, m)
+        os.makedirs(mdir, exist_ok=True)
+        with open(os.path.join(mdir, "config.toml"), "w") as f:
+            f.write(sweep.member_text(text, m))
+        return {"M_LR_over_M_tot": 0.0, "M_LF_over_M_tot": 0.0, "bodies": 1, "wall_s": 0.0}
+
+    def measure(run_dir, kind):
+        with open(os.path.join(run_dir, "config.toml"), "rb") as f:
+            raw = tomllib.load(f)
+        t, p = raw["bodies"]
+        rho = materials.material("basalt").rho0
+        Q = energetics.specific_energy(rho * p["radius"] ** 3, rho * t["radius"] ** 3, raw["impact"]["speed"])
+        q = Q / energetics.qstar_law("basalt", raw["impact"]["speed"])(t["radius"], rho)
+        seen.append((os.path.dirname(os.path.dirname(run_dir)), q))
+        return m_lr(q, t["radius"])
+
+    monkeypatch.setattr(sweep, "_run_member", run_member)
+    monkeypatch.setattr(qstar, "measure", measure)
+    return seen
+
+
 def test_bisection_finds_the_half_mass_point(tmp_path, monkeypatch):
     # M_LR/M_tot = 1 / (1 + (q / 1.7)^2): exactly 0.5 at q = 1.7; the ln-linear interpolation after 6 halvings
     # of ln(10) is within 1 % of it
-    seen = []
-    monkeypatch.setattr(qstar.runner, "run", lambda cfg, text, out, progress: seen.append(cfg))
-
-    def fake_measure(run_dir, kind):
-        cfg = seen[-1]
-        r_p = cfg.bodies[1].radius
-        rho = 2700.0
-        Q = energetics.specific_energy(rho * r_p**3, rho * 10.0**3, 5000.0)
-        q = Q / energetics.qstar_law("basalt", 5000.0)(10.0, rho)
-        return 1.0 / (1.0 + (q / 1.7) ** 2)
-
-    monkeypatch.setattr(qstar, "measure", fake_measure)
+    seen = _fake_trials(monkeypatch, lambda q, R: 1.0 / (1.0 + (q / 1.7) ** 2))
     res = qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), bracket=(0.3, 3.0), iterations=6, particles=100)
     assert res["q_star"] == pytest.approx(1.7, rel=0.01)
-    assert res["regime"] == "strength" and len(seen) == 8
+    assert res["regime"] == "strength" and len(seen) == 8 and res["trials_per_round"] == 1
+    # the trial projectiles realise the asked q, and each round is its own sweep directory
+    assert [q for _, q in seen[:3]] == pytest.approx([0.3, 3.0, math.sqrt(0.9)], rel=1e-9)
+    assert [d[-7:] for d, _ in seen] == ["round00", "round00"] + [f"round{n:02d}" for n in range(1, 7)]
+
+
+def test_rounds_of_three_trials_narrow_the_bracket_fourfold(tmp_path, monkeypatch):
+    seen = _fake_trials(monkeypatch, lambda q, R: 1.0 / (1.0 + (q / 1.7) ** 2))
+    res = qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), bracket=(0.3, 3.0), iterations=3, particles=100,
+                           trials_per_round=3)
+    assert len(seen) == 2 + 3 * 3 and res["rounds"] == 4 and res["trials_per_round"] == 3
+    lo, hi = res["bracket_final"]
+    assert lo < 1.7 < hi and math.log(hi / lo) == pytest.approx(math.log(10.0) / 4**3, rel=1e-9)
+    assert res["q_star"] == pytest.approx(1.7, rel=0.01)
+    # round 1's trials are the quartiles of ln q in [0.3, 3]
+    assert [q for d, q in seen if d.endswith("round01")] == pytest.approx(
+        [0.3 * 10 ** (j / 4) for j in (1, 2, 3)], rel=1e-9)
+
+
+def test_a_noisy_non_monotone_round_keeps_a_straddling_pair(tmp_path, monkeypatch):
+    # trials at q = 0.53, 0.95, 1.69 give 0.7, 0.45 and (noise) 0.6 again; the first fall below one half,
+    # between 0.53 and 0.95, bounds the search
+    table = {0.3: 0.9, 3.0: 0.1}
+
+    def m_lr(q, R):
+        return next((v for k, v in table.items() if abs(q / k - 1) < 1e-9), 0.7 if q < 0.7 else 0.45 if q < 1.2
+                    else 0.6)
+
+    _fake_trials(monkeypatch, m_lr)
+    res = qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), bracket=(0.3, 3.0), iterations=1, particles=100,
+                           trials_per_round=3)
+    assert res["bracket_final"] == pytest.approx([0.3 * 10 ** 0.25, 0.3 * 10 ** 0.5])
+    assert res["M_LR_at_bracket"] == [0.7, 0.45]
 
 
 def test_a_bracket_that_misses_is_an_error_naming_it(tmp_path, monkeypatch):
-    monkeypatch.setattr(qstar.runner, "run", lambda *a, **k: None)
-    monkeypatch.setattr(qstar, "measure", lambda run_dir, kind: 0.9)
+    _fake_trials(monkeypatch, lambda q, R: 0.9)
     with pytest.raises(config.ConfigError, match=r"--bracket = 0.3,3 does not bracket M_LR/M_tot = 0.5"):
         qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), bracket=(0.3, 3.0), particles=100)
 
 
 @pytest.mark.parametrize("kw, match", [
     (dict(bracket=(3.0, 1.0)), "need 0 < q_lo < q_hi"), (dict(bracket=(0.0, 1.0)), "need 0 < q_lo < q_hi"),
+    (dict(iterations=-1), "--iterations = -1"), (dict(trials_per_round=0), "--trials-per-round = 0"),
 ])
 def test_bad_bracket_before_any_run(tmp_path, kw, match):
     with pytest.raises(config.ConfigError, match=match):
@@ -77,18 +138,8 @@ def test_a_sweep_goes_on_past_a_radius_whose_bracket_misses(tmp_path, monkeypatc
     sweep ends with the error naming --bracket (so `jaxsph qstar` exits 2)."""
     import json
 
-    seen = []
-    monkeypatch.setattr(qstar.runner, "run", lambda cfg, text, out, progress: seen.append(cfg.bodies[0].radius))
     # R = 1 m never drops below half; at R = 10 m M_LR/M_tot = 1 / (1 + q)
-    monkeypatch.setattr(qstar, "measure", lambda run_dir, kind: 0.9 if seen[-1] == 1.0 else 1.0 / (1.0 + qs[-1]))
-    qs = []
-    real = qstar.trial_config
-
-    def sized(*a, **k):
-        qs.append(a[4])
-        return real(*a, **k)
-
-    monkeypatch.setattr(qstar, "trial_config", sized)
+    _fake_trials(monkeypatch, lambda q, R: 0.9 if R == 1.0 else 1.0 / (1.0 + q))
     with pytest.raises(config.ConfigError, match=r"--bracket = 0.3,3 does not bracket .* at R = 1 m"):
         qstar.sweep("basalt", [1.0, 10.0], [5000.0], str(tmp_path / "s"), iterations=2, particles=100)
     res = json.loads((tmp_path / "s" / "qstar.json").read_text())
@@ -96,3 +147,87 @@ def test_a_sweep_goes_on_past_a_radius_whose_bracket_misses(tmp_path, monkeypatc
     assert "does not bracket" in res[0]["error"]
     assert res[1]["q_star"] == pytest.approx(1.0, rel=0.15)  # exact 1; ln-linear over the final bracket
     assert (tmp_path / "s" / "qstar.png").exists()
+
+
+def test_cli_bad_input_names_the_flag(tmp_path, capsys):
+    cases = [(["--out", tmp_path / "a", "--trials-per-round", "0"], "--trials-per-round = 0"),
+             (["--out", tmp_path / "b", "--bracket", "1"], "--bracket = '1'"),
+             (["--radii", "10"], "give --out DIR (or --resume DIR)"),
+             (["--resume", tmp_path / "nowhere"], "no request.json (not a jaxsph qstar directory)"),
+             (["--resume", tmp_path, "--particles", "100", "--out", tmp_path / "c"],
+              "--resume DIR takes no --particles, --out")]
+    for extra, message in cases:
+        assert cli.main(["qstar", "--quiet", *map(str, extra)]) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert not any((tmp_path / d).exists() for d in "abc")
+
+
+# A search small enough for the slow set: 150 target particles, 3 trials (~35 s on 2 cores)
+SEARCH = ["qstar", "--radii", "10", "--speeds", "5000", "--particles", "150", "--projectile-particles", "10",
+          "--iterations", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def search(tmp_path_factory):
+    out = tmp_path_factory.mktemp("qstar") / "search"
+    assert cli.main([*SEARCH, "--out", str(out)]) == 0
+    return out
+
+
+def _csv(path):
+    with open(path) as f:
+        return f.read()
+
+
+@pytest.mark.slow
+def test_a_killed_search_resumes_to_the_same_tables(search, tmp_path, capsys):
+    point = search / "v5000_R10"
+    assert (point / "round00" / "members" / "001" / "member.json").exists()
+    assert len(_csv(search / "qstar.csv").splitlines()) == 1 + 3
+    cut = tmp_path / "cut"
+    shutil.copytree(search, cut)
+    # killed inside round 1's trial: no member.json, its last snapshot not written, the tables not yet updated
+    trial = cut / "v5000_R10" / "round01" / "members" / "000"
+    os.remove(trial / "member.json")
+    os.remove(io.snapshots(str(trial))[-1])
+    for f in ("qstar.csv", "qstar.json"):
+        os.remove(cut / f)
+    first = cut / "v5000_R10" / "round00" / "members" / "000"
+    stamps = {f: os.path.getmtime(first / f) for f in os.listdir(first)}
+    assert cli.main(["qstar", "--resume", str(cut), "--quiet"]) == 0
+    capsys.readouterr()
+    assert _csv(cut / "qstar.csv") == _csv(search / "qstar.csv")
+    assert json.loads((cut / "qstar.json").read_text()) == json.loads((search / "qstar.json").read_text())
+    assert {f: os.path.getmtime(first / f) for f in os.listdir(first)} == stamps  # round 0 was read, not rerun
+    assert "0 finished, 1 to run" in (cut / "v5000_R10" / "round01" / "ensemble.log").read_text()
+    # a round that holds other trials than the search would run is refused
+    spec = json.loads((cut / "v5000_R10" / "round01" / "sweep.json").read_text())
+    spec["members"][0]["projectile_radius"] *= 1.1
+    (cut / "v5000_R10" / "round01" / "sweep.json").write_text(json.dumps(spec))
+    assert cli.main(["qstar", "--resume", str(cut), "--quiet"]) == 2
+    assert "holds other trials than this Q*_D search would run" in capsys.readouterr().err
+
+
+# slow: two processes compile the same programs side by side on the 2 cores
+@pytest.mark.slow
+def test_two_processes_run_each_round_together(search, tmp_path):
+    """With two jax.distributed processes a round holds two trials, one on each; the search equals the
+    single-process one with --trials-per-round 2."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert cli.main([*SEARCH, "--out", str(one), "--trials-per-round", "2"]) == 0
+    cmd = [sys.executable, "-c", "import sys; from jaxsph.cli import main; sys.exit(main())", *SEARCH, "--out",
+           str(two), "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [subprocess.Popen(cmd + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) for i in range(2)]
+    logs = [p.communicate(timeout=900)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(log[-3000:] for log in logs)
+    assert _csv(two / "qstar.csv") == _csv(one / "qstar.csv")
+    assert len(_csv(two / "qstar.csv").splitlines()) == 1 + 4  # the bracket ends, then one round of two
+    assert json.loads((two / "request.json").read_text())["trials_per_round"] == 2
+    r1 = two / "v5000_R10" / "round01"
+    assert "member 000" in (r1 / "ensemble.0.log").read_text()
+    assert "member 001" in (r1 / "ensemble.1.log").read_text()
+    assert "member 001" not in (r1 / "ensemble.0.log").read_text()

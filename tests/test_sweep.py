@@ -79,6 +79,31 @@ def test_member_config_changes_only_angle_speed_and_seed():
         sweep.member_text(TINY.split("[impact]")[0], m)
 
 
+def test_a_member_that_sizes_the_projectile_changes_only_its_radius():
+    from jaxsph.impact import config
+
+    base = config.loads(TINY)
+    cfg = config.loads(sweep.member_text(TINY, sweep.Member(0, 30.0, 5000.0, 0, projectile_radius=42.5)))
+    assert cfg.bodies[1].radius == 42.5 and cfg.bodies[1].particles == base.bodies[1].particles
+    assert cfg.bodies[0] == base.bodies[0]
+    with pytest.raises(sweep.SweepError, match="impact.projectile = 'bullet'"):
+        sweep.member_text(TINY.replace('speed = 5000.0', 'projectile = "bullet"\nspeed = 5000.0'),
+                          sweep.Member(0, 30.0, 5000.0, 0, projectile_radius=1.0))
+
+
+@pytest.mark.parametrize("members, match", [
+    ([], "at least one member"),
+    ([sweep.Member(1, 30.0, 5000.0, 0)], "numbered 0, 1, ... in order"),
+    ([sweep.Member(0, 30.0, 5000.0, 0, 5.0), sweep.Member(1, 30.0, 5000.0, 0, 5.0)], "the same angle, speed"),
+    ([sweep.Member(0, 30.0, 5000.0, 0, -1.0)], r"member 000 .*projectile radius -1.0 must be > 0"),
+    ([sweep.Member(0, 90.0, 5000.0, 0)], r"member 000 .*angle 90.0 must lie in \[0, 90\)"),
+])
+def test_a_list_of_members_is_checked_before_anything_is_written(tmp_path, members, match):
+    with pytest.raises(sweep.SweepError, match=match):
+        sweep.start(TINY, str(tmp_path / "s"), members, phase="sph")
+    assert not (tmp_path / "s").exists()
+
+
 def test_sfd_slope_and_median_on_known_tables():
     # N(>=D_k) = k for D_k = k^(-1/2.5): the cumulative slope is exactly -2.5 over the fitted bodies
     k = np.arange(1, 201, dtype=float)

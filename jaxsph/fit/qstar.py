@@ -3,7 +3,7 @@
 Benz & Asphaug (1999, "BA99") define the catastrophic-disruption threshold Q*_D as the
 specific energy Q = m_p v^2 / (2 M_t) at which the largest remnant holds M_LR/M_tot = 0.5.
 ``find_qstar`` measures it with jaxsph for one target radius, speed and angle: each trial is
-an impact (``runner.run`` of a config built here) with the projectile sized for a chosen
+an impact (a member of a sweep, below, of a config built here) with the projectile sized for a chosen
 ratio q = Q / Q*_D,BA99(R); M_LR/M_tot is measured at the end of the fragmentation phase;
 bisection in ln q brackets M_LR/M_tot = 0.5, and the answer is the ln-linear interpolation
 between the last bracket ends, Q*_D = q* Q*_D,BA99.
@@ -19,26 +19,40 @@ phase -- SPH alone plus the bound-mass estimate, not the N-body reaccumulation (
 ``jaxsph impact`` runs; at Q ~ Q*_D the bound-mass estimate and the reaccumulated M_LR of
 the qstar-1km preset agreed to 1 %: 75 % and 74 %, README).
 
-Outputs (``out_dir``): ``trials/NNN/`` (each trial's run directory), ``qstar.csv`` (one row
-per trial: radius, speed, q, Q, M_LR/M_tot, regime), ``qstar.json`` (per radius: Q*_D, the
-BA99 value, their ratio, the particle count and bracket) and ``qstar.png`` (the measured
-Q*_D over BA99's curve).
+The trials of one (radius, speed) run in rounds, each round a sweep of whole impacts
+(``jaxsph.impact.sweep``) whose members differ only in the projectile's radius: round 0 the two
+bracket ends, then K trials per round equally spaced in ln q (K = 1: bisection; by default K is the
+number of ``jax.distributed`` processes, so that on P GPUs or hosts P trials run at once and each
+round narrows the bracket (P + 1)-fold).
+
+Outputs (``out_dir``): ``request.json`` (the search's arguments, what ``--resume`` continues),
+``vV_RR/roundNN/`` (round NN of the point at speed V and radius R: a sweep directory, each trial's
+run in ``members/NNN/``; its ``ensemble.csv`` has the sweep's columns, whose M_LR is the
+friends-of-friends body over every particle, not this module's measure), ``qstar.csv`` (one row per trial: radius, speed, q, Q, M_LR/M_tot, regime,
+run directory), ``qstar.json`` (per radius: Q*_D, the BA99 value, their ratio, the particle count
+and bracket) and ``qstar.png`` (the measured Q*_D over BA99's curve).  A search killed at any point
+and resumed (``jaxsph qstar --resume DIR``) reads its finished trials back, replays the same
+decisions, resumes the unfinished trial and ends with the same tables.
 """
 
 from __future__ import annotations
 
-import copy
+import json
 import logging
 import math
 import os
+import shutil
 from dataclasses import dataclass
 
+import jax
 import numpy as np
 
+from jaxsph import __version__
 from jaxsph.post import analysis, energetics
 from jaxsph.fit import law_reference
 from jaxsph import io
 from jaxsph.impact import runner
+from jaxsph.impact import sweep as sweep_mod
 from jaxsph.impact.model import snapshot_inputs
 from jaxsph.impact import config as _config
 from jaxsph.materials import library as _materials
@@ -109,44 +123,78 @@ def check_bracket(bracket) -> tuple[float, float]:
     return lo, hi
 
 
+def check_rounds(iterations, trials_per_round) -> tuple[int, int]:
+    """(rounds after the bracket ends, trials per round), validated before any run; ``trials_per_round``
+    None: one per process of a ``jax.distributed`` run (1, plain bisection, in one process)."""
+    if not (isinstance(iterations, int) and iterations >= 0):
+        raise _config.ConfigError(f"--iterations = {iterations!r}: give the number of rounds, an integer >= 0")
+    k = jax.process_count() if trials_per_round is None else trials_per_round
+    if not (isinstance(k, int) and k >= 1):
+        raise _config.ConfigError(f"--trials-per-round = {k!r}: give an integer >= 1 (1: bisection)")
+    return iterations, k
+
+
 def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angle: float = 45.0,
                particles: int = 2000, projectile_particles: int = 30, bracket=(0.3, 3.0), iterations: int = 4,
-               seed: int = 0, trials: list | None = None) -> dict:
-    """Q*_D [J/kg] of ``material`` at ``radius`` [m] and ``speed`` [m/s] by bisection (module docstring).
+               seed: int = 0, trials_per_round: int | None = None, resume: bool = False,
+               trials: list | None = None) -> dict:
+    """Q*_D [J/kg] of ``material`` at ``radius`` [m] and ``speed`` [m/s] (module docstring).
+
+    Round 0 runs the bracket ends; each of the ``iterations`` rounds after it runs ``trials_per_round``
+    trials equally spaced in ln q inside the bracket and keeps the pair of neighbours that straddles
+    M_LR/M_tot = 0.5 (one trial: bisection).  Each round is a sweep (:func:`jaxsph.impact.sweep.start`,
+    phase "sph") in ``out_dir/roundNN/`` whose members differ only in the projectile's radius, so they
+    share their compiled programs and, under ``jax.distributed``, run on different processes at once.
+    ``resume``: rounds already in ``out_dir`` are resumed (finished trials are read, not rerun).
     Appends each :class:`Trial` to ``trials``; raises ConfigError when the bracket does not bracket 0.5."""
     lo, hi = check_bracket(bracket)
-    if iterations < 0:
-        raise _config.ConfigError(f"--iterations = {iterations}: must be >= 0")
+    iterations, k = check_rounds(iterations, trials_per_round)
     kind, share = regime(material, radius, speed)
     law = energetics.qstar_law(material, speed)
     qs_ba99 = float(law(radius, _materials.material(material).rho0))
     trials = [] if trials is None else trials
+    base, _ = trial_config(material, radius, speed, angle, 1.0, particles=particles,
+                           projectile_particles=projectile_particles, gravity=kind == "gravity", seed=seed)
+    text = _config.to_text(base, f"jaxsph qstar trials: {material}, R = {radius:g} m, {speed:g} m/s; each member "
+                                 "sets the projectile's radius")
 
-    def run_trial(q: float) -> float:
-        raw, _ = trial_config(material, radius, speed, angle, q, particles=particles,
-                              projectile_particles=projectile_particles, gravity=kind == "gravity", seed=seed)
-        cfg = _config.validate(copy.deepcopy(raw))
-        rd = os.path.join(out_dir, "trials", f"{len(trials):03d}")
-        runner.run(cfg, _config.to_text(raw), rd, progress=False)
-        m = measure(rd, kind)
-        trials.append(Trial(radius, speed, q, q * qs_ba99, m, kind, rd))
-        log.info("R = %g m, v = %g m/s: Q/Q*_D,BA99 = %.4g -> M_LR/M_tot = %.4f (%s regime)", radius, speed, q, m,
-                 kind)
-        return m
+    def run_round(n: int, qs: list[float]) -> list[float]:
+        rdir = os.path.join(out_dir, f"round{n:02d}")
+        members = [sweep_mod.Member(i, float(angle), float(speed), int(seed),
+                                projectile_radius=law_reference.member_config(base, q)[1]) for i, q in enumerate(qs)]
+        log.info("R = %g m, v = %g m/s, round %d: Q/Q*_D,BA99 = %s", radius, speed, n,
+                 ", ".join(f"{q:.4g}" for q in qs))
+        if resume and os.path.exists(os.path.join(rdir, "sweep.json")):
+            _check_round(rdir, members)
+            sweep_mod.resume(rdir, progress=False)
+        else:
+            if resume and os.path.exists(rdir):  # killed before its sweep.json: nothing of it ran
+                if jax.process_index() == 0:
+                    shutil.rmtree(rdir)
+                sweep_mod.barrier("jaxsph qstar: round cleared")
+            sweep_mod.start(text, rdir, members, phase="sph", progress=False)
+        out = []
+        for m, q in zip(members, qs):
+            mdir = sweep_mod.member_dir(rdir, m)
+            value = measure(mdir, kind)
+            trials.append(Trial(radius, speed, q, q * qs_ba99, value, kind, mdir))
+            log.info("R = %g m, v = %g m/s: Q/Q*_D,BA99 = %.4g -> M_LR/M_tot = %.4f (%s regime)", radius, speed, q,
+                     value, kind)
+            out.append(value)
+        return out
 
-    m_lo, m_hi = run_trial(lo), run_trial(hi)
+    m_lo, m_hi = run_round(0, [lo, hi])
     if not (m_lo > 0.5 > m_hi):
         raise _config.ConfigError(
             f"--bracket = {lo:g},{hi:g} does not bracket M_LR/M_tot = 0.5 at R = {radius:g} m: "
             f"M_LR/M_tot = {m_lo:.3f} at q = {lo:g} and {m_hi:.3f} at q = {hi:g} (need > 0.5, then < 0.5); "
             "widen it")
-    for _ in range(iterations):
-        mid = math.sqrt(lo * hi)
-        m_mid = run_trial(mid)
-        if m_mid > 0.5:
-            lo, m_lo = mid, m_mid
-        else:
-            hi, m_hi = mid, m_mid
+    for n in range(1, iterations + 1):
+        qs = [math.exp(math.log(lo) + j / (k + 1) * (math.log(hi) - math.log(lo))) for j in range(1, k + 1)]
+        points = [(lo, m_lo), *zip(qs, run_round(n, qs)), (hi, m_hi)]
+        # the first point at or below one half, so a noisy non-monotone M_LR(q) still gives a straddling pair
+        j = next(i for i in range(1, len(points)) if points[i][1] <= 0.5)
+        (lo, m_lo), (hi, m_hi) = points[j - 1], points[j]
     # ln-linear interpolation of M_LR between the bracket ends
     w = (m_lo - 0.5) / (m_lo - m_hi)
     q_star = math.exp(math.log(lo) + w * (math.log(hi) - math.log(lo)))
@@ -154,15 +202,30 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
             "particles": particles, "projectile_particles": projectile_particles, "regime": kind,
             "gravity_share_ba99": share, "measure": "largest intact fragment (D < 0.5)" if kind == "strength"
             else "BA99 bound mass at the end of the fragmentation phase",
+            "rounds": iterations + 1, "trials_per_round": k,
             "bracket_final": [lo, hi], "M_LR_at_bracket": [m_lo, m_hi], "q_star": q_star,
             "QstarD_J_per_kg": q_star * qs_ba99, "QstarD_ba99_J_per_kg": qs_ba99,
             "ratio_to_ba99": q_star, "within_factor_1p5": bool(1 / 1.5 <= q_star <= 1.5)}
 
 
+def _check_round(rdir: str, members: list) -> None:
+    with open(os.path.join(rdir, "sweep.json"), encoding="utf-8") as f:
+        had = [sweep_mod.Member(**m) for m in json.load(f)["members"]]
+    if had != members:
+        raise _config.ConfigError(f"--resume: {rdir} holds other trials than this Q*_D search would run "
+                                  f"({[m.projectile_radius for m in had]} m against "
+                                  f"{[m.projectile_radius for m in members]} m); not a round of this search")
+
+
+REQUEST = "request.json"  # the search's own arguments: what --resume continues
+
+
 def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
-    """``find_qstar`` for every radius x speed; writes qstar.csv, qstar.json and qstar.png."""
+    """``find_qstar`` for every radius x speed; writes request.json, qstar.csv, qstar.json and qstar.png.
+    ``kw``: ``find_qstar``'s keyword arguments."""
     if os.path.exists(out_dir) and os.listdir(out_dir):
-        raise runner.RunError(f"output directory {out_dir!r} is not empty")
+        raise runner.RunError(f"output directory {out_dir!r} is not empty (continue a search with --resume)")
+    radii, speeds = [float(r) for r in radii], [float(v) for v in speeds]
     for r in radii:
         if not (r > 0 and math.isfinite(r)):
             raise _config.ConfigError(f"--radii: {r!r} is not a positive radius (m)")
@@ -172,21 +235,54 @@ def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
     for v in speeds:
         energetics.qstar_law(material, v)  # a material without a BA99 law fails here, before any run
     check_bracket(kw.get("bracket", (0.3, 3.0)))
-    os.makedirs(out_dir, exist_ok=True)
+    # resolved now, so that a resume with another number of processes replays the same rounds
+    kw["trials_per_round"] = check_rounds(kw.get("iterations", 4), kw.get("trials_per_round"))[1]
+    request = {"version": __version__, "material": material, "radii_m": radii, "speeds_m_s": speeds,
+               **{key: list(val) if isinstance(val, tuple) else val for key, val in kw.items()}}
+    sweep_mod.barrier("jaxsph qstar: checked")
+    if jax.process_index() == 0:
+        os.makedirs(out_dir, exist_ok=True)
+        io.write_json(os.path.join(out_dir, REQUEST), request)
+    sweep_mod.barrier("jaxsph qstar: directory")
+    return _search(request, out_dir, resume=False)
+
+
+def resume(out_dir: str) -> list[dict]:
+    """Continue the Q*_D search in ``out_dir`` (killed at any point): finished trials are read back and
+    the bisection replays them, unfinished trials resume or start; the result equals an uninterrupted
+    search's."""
+    path = os.path.join(out_dir, REQUEST)
+    if not os.path.exists(path):
+        raise runner.RunError(f"--resume {out_dir!r}: no {REQUEST} (not a jaxsph qstar directory)")
+    with open(path, encoding="utf-8") as f:
+        request = json.load(f)
+    return _search(request, out_dir, resume=True)
+
+
+_KWARGS = ("angle", "particles", "projectile_particles", "bracket", "iterations", "seed", "trials_per_round")
+
+
+def _search(request: dict, out_dir: str, *, resume: bool) -> list[dict]:
+    material = request["material"]
+    kw = {k: request[k] for k in _KWARGS if k in request}
     trials: list[Trial] = []
     results, missed = [], []
-    for v in speeds:
-        for r in radii:
+    for v in request["speeds_m_s"]:
+        for r in request["radii_m"]:
             try:
                 results.append(find_qstar(material, r, v, os.path.join(out_dir, f"v{v:g}_R{r:g}"), trials=trials,
-                                          **kw))
+                                          resume=resume, **kw))
             except _config.ConfigError as e:
+                if str(e).startswith("--resume"):
+                    raise
                 # a bracket that misses at one radius should not cost the others their runs: the
                 # point is recorded with the reason, the sweep goes on, and the error comes at the end
                 missed.append(str(e))
                 results.append({"material": material, "radius_m": r, "speed_m_s": v, "error": str(e)})
-            _write(out_dir, trials, results)
-    plot(out_dir, material, [r for r in results if "error" not in r])
+            if jax.process_index() == 0:
+                _write(out_dir, trials, results)
+    if jax.process_index() == 0:
+        plot(out_dir, material, [r for r in results if "error" not in r])
     if missed:
         raise _config.ConfigError("; ".join(missed) + f" (the other points are in {out_dir}/qstar.json)")
     return results

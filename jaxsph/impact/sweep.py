@@ -7,8 +7,9 @@ Sweep directory::
     DIR/config.toml          the base config, exactly as given
     DIR/sweep.json           the sweep: phase, angles, speeds, seeds, SFD diameters, members (the resume check)
     DIR/members/NNN/         member NNN's run directory (``jaxsph impact``'s layout, or ``jaxsph run``'s with
-                             phase "sph"), its own config.toml (the base with [impact] speed, angle and
-                             [run] seed set), snapshots, outcome.json / summary.json and run.log
+                             phase "sph"), its own config.toml (the base with [impact] speed, angle,
+                             [run] seed and, where the sweep sets it, the projectile's radius), snapshots,
+                             outcome.json / summary.json and run.log
     DIR/members/NNN/member.json   the member's row, written last: a member is finished when it exists
     DIR/ensemble.csv         one row per finished member (:data:`COLUMNS` and N(>D) at the chosen D)
     DIR/ensemble.json        the spread over flaw seeds at each (angle, speed), the columns' meaning
@@ -18,7 +19,11 @@ Sweep directory::
     DIR/ensemble.log         progress lines (each member's run.log gets its own)
 
 Members are ordered seed slowest, then speed, angle fastest, so the first members already span the
-angles.  Member k uses flaw and lattice seed ``run.seed + s`` for its seed index s.
+angles.  Member k uses flaw and lattice seed ``run.seed + s`` for its seed index s.  :func:`start` runs
+any list of members instead of the grid; a member may then also set the projectile's radius
+(``jaxsph qstar`` sizes its trial projectiles so), which keeps the projectile's ``particles`` as given
+(the same shapes, so the members share their compiled programs) or, with ``spacing`` or neither, its
+lattice spacing.
 
 Why sequential: on a CPU a vmapped batch of the adaptive engine would turn every member's list-rebuild
 ``cond`` into a ``select`` (every member rebuilds every step) and wait for the longest member; run one
@@ -54,13 +59,15 @@ from jaxsph.logs import log_to, logger
 from jaxsph.schema import AUTO
 
 PHASES = ("all", "sph")
-COLUMNS = ("member", "angle_deg", "speed_m_s", "seed", "M_LR_over_M_tot", "M_LF_over_M_tot", "bodies",
+COLUMNS = ("member", "angle_deg", "speed_m_s", "seed", "projectile_radius_m", "M_LR_over_M_tot", "M_LF_over_M_tot", "bodies",
            "sfd_slope", "median_ejecta_speed_m_s", "Q_over_QstarD", "t_end_s", "wall_s")
 COLUMN_DOC = {
     "member": "member index (its directory members/NNN)",
     "angle_deg": "impact angle from the surface normal [deg]",
     "speed_m_s": "impact speed [m/s]",
     "seed": "jax.random seed of the lattice jitter and the Weibull flaws",
+    "projectile_radius_m": "the projectile's radius [m] (the config's unless the sweep sets it; NaN for an "
+                           "ellipsoid)",
     "M_LR_over_M_tot": "largest remnant / colliding mass (phase all: after reaccumulation, vapour left out at the "
                        "handoff counted in M_tot; phase sph: largest friends-of-friends body at the end of the "
                        "fragmentation phase)",
@@ -89,13 +96,15 @@ class Member:
     angle: float  # deg from the surface normal
     speed: float  # m/s
     seed: int  # jax.random seed
+    projectile_radius: float | None = None  # m; None: the config's
 
     @property
     def name(self) -> str:
         return f"{self.index:03d}"
 
     def describe(self) -> str:
-        return f"member {self.name} (angle {self.angle:g} deg, speed {self.speed:g} m/s, seed {self.seed})"
+        size = "" if self.projectile_radius is None else f", projectile radius {self.projectile_radius:.6g} m"
+        return f"member {self.name} (angle {self.angle:g} deg, speed {self.speed:g} m/s, seed {self.seed}{size})"
 
 
 def grid(angles: Sequence[float], speeds: Sequence[float], seeds: Sequence[int]) -> list[Member]:
@@ -126,18 +135,35 @@ def grid(angles: Sequence[float], speeds: Sequence[float], seeds: Sequence[int])
 
 
 def member_text(base_text: str, m: Member) -> str:
-    """The member's config: the base config with ``[impact] angle, speed`` and ``[run] seed`` set."""
-    if not tomllib.loads(base_text).get("impact"):
+    """The member's config: the base config with ``[impact] angle, speed``, ``[run] seed`` and, where the
+    member sets it, the projectile body's ``radius`` set."""
+    raw = tomllib.loads(base_text)
+    if not raw.get("impact"):
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
-    return _set_keys(base_text, {"impact": {"angle": m.angle, "speed": m.speed}, "run": {"seed": m.seed}},
-                     f"ensemble {m.describe()}")
+    _update(raw, {"impact": {"angle": m.angle, "speed": m.speed}, "run": {"seed": m.seed}})
+    if m.projectile_radius is not None:
+        projectile_body(raw)["radius"] = float(m.projectile_radius)
+    return _config.to_text(raw, f"ensemble {m.describe()}")
+
+
+def projectile_body(raw: dict) -> dict:
+    """The projectile's ``[[bodies]]`` entry of the raw config (named by ``[impact] projectile``)."""
+    name = raw.get("impact", {}).get("projectile", "projectile")
+    for body in raw.get("bodies", []):
+        if body.get("name") == name:
+            return body
+    raise SweepError(f"impact.projectile = {name!r}: no [[bodies]] entry has that name")
+
+
+def _update(raw: dict, tables: dict) -> None:
+    for table, keys in tables.items():
+        raw[table] = dict(raw.get(table, {}), **keys)
 
 
 def _set_keys(text: str, tables: dict, title: str = "") -> str:
     """The config ``text`` with the keys of ``tables`` ({table: {key: value}}) set, as commented TOML."""
     raw = tomllib.loads(text)
-    for table, keys in tables.items():
-        raw[table] = dict(raw.get(table, {}), **keys)
+    _update(raw, tables)
     return _config.to_text(raw, title)
 
 
@@ -171,7 +197,8 @@ def weighted_median(v: np.ndarray, w: np.ndarray) -> float:
     return float(v[o][np.searchsorted(c, 0.5 * c[-1])])
 
 
-def member_row(m: Member, mdir: str, phase: str, diameters: Sequence[float], wall: float) -> dict:
+def member_row(m: Member, mdir: str, phase: str, diameters: Sequence[float], wall: float,
+               projectile_radius: float = float("nan")) -> dict:
     """The member's row of ensemble.csv from its run directory (outcome.json or summary.json)."""
     if phase == "all":
         with open(os.path.join(mdir, "outcome.json"), encoding="utf-8") as f:
@@ -189,6 +216,7 @@ def member_row(m: Member, mdir: str, phase: str, diameters: Sequence[float], wal
     first = int(np.argmax(mass))
     others = np.arange(len(mass)) != first
     row = {"member": m.index, "angle_deg": m.angle, "speed_m_s": m.speed, "seed": m.seed,
+           "projectile_radius_m": float(projectile_radius),
            "M_LR_over_M_tot": float(lr), "M_LF_over_M_tot": float(lf), "bodies": int(len(mass)),
            "sfd_slope": sfd_slope(mass, diam),
            "median_ejecta_speed_m_s": weighted_median(speed[others], mass[others]),
@@ -223,8 +251,9 @@ def sfd_diameters(cfg, text: str, diameters) -> list[float]:
 
 def sweep(text: str, out_dir: str, *, angles, speeds=None, seeds: int = 1, phase: str = "all",
           diameters=None, nbody_end_time: float | None = None, progress: bool = True) -> dict:
-    """Start a sweep of the config ``text`` into the new directory ``out_dir``; see the module docstring.
-    ``seeds``: the number of flaw realisations (seeds run.seed, run.seed + 1, ...)."""
+    """Start a sweep of the config ``text`` over every angle x speed x seed into the new directory
+    ``out_dir``; see the module docstring.  ``seeds``: the number of flaw realisations (seeds run.seed,
+    run.seed + 1, ...)."""
     if phase not in PHASES:
         raise SweepError(f"--phase = {phase!r}: choose one of {list(PHASES)}")
     if not isinstance(seeds, int) or seeds < 1:
@@ -240,20 +269,59 @@ def sweep(text: str, out_dir: str, *, angles, speeds=None, seeds: int = 1, phase
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
     speeds = [cfg.impact.speed] if speeds is None else speeds
     members = grid(angles, speeds, [cfg.run.seed + k for k in range(seeds)])
-    spec = {"version": __version__, "phase": phase, "angles_deg": [float(a) for a in angles],
-            "speeds_m_s": [float(s) for s in speeds], "seeds": [cfg.run.seed + k for k in range(seeds)],
+    return start(text, out_dir, members, phase=phase, diameters=diameters, progress=progress)
+
+
+def start(text: str, out_dir: str, members: Sequence[Member], *, phase: str = "all", diameters=None,
+          progress: bool = True) -> dict:
+    """Run the given ``members`` (indices 0, 1, ... in order) of the config ``text`` as a sweep in the new
+    directory ``out_dir``: what :func:`sweep` does for its grid, for any list (``jaxsph qstar``'s trials)."""
+    if phase not in PHASES:
+        raise SweepError(f"--phase = {phase!r}: choose one of {list(PHASES)}")
+    members = list(members)
+    _check_members(members)
+    cfg = _config.loads(text)
+    if cfg.impact is None:
+        raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
+    if any(m.projectile_radius is not None for m in members):
+        projectile_body(tomllib.loads(text))  # the body they size exists
+    spec = {"version": __version__, "phase": phase,
+            "angles_deg": _unique(m.angle for m in members), "speeds_m_s": _unique(m.speed for m in members),
+            "seeds": _unique(m.seed for m in members),
             "sfd_diameters_m": sfd_diameters(cfg, text, diameters), "config_sha256": _sha(text),
             "members": [dataclasses.asdict(m) for m in members]}
     if os.path.exists(out_dir) and (not os.path.isdir(out_dir) or os.listdir(out_dir)):
         raise SweepError(f"--out {out_dir!r} already exists and is not an empty directory; continue a sweep "
                          f"with --resume {out_dir} or choose another directory (nothing was overwritten)")
-    _barrier("jaxsph ensemble: checked")  # every process has looked before process 0 writes
+    barrier("jaxsph ensemble: checked")  # every process has looked before process 0 writes
     if jax.process_index() == 0:
         os.makedirs(out_dir, exist_ok=True)
         io.write_text(os.path.join(out_dir, "config.toml"), text)
         io.write_json(os.path.join(out_dir, "sweep.json"), spec)
-    _barrier("jaxsph ensemble: directory")
+    barrier("jaxsph ensemble: directory")
     return _run(text, spec, out_dir, progress)
+
+
+def _unique(values) -> list:
+    return list(dict.fromkeys(values))  # in order of first appearance: the grid's order of the given values
+
+
+def _check_members(members: list[Member]) -> None:
+    if not members:
+        raise SweepError("a sweep needs at least one member")
+    for k, m in enumerate(members):
+        if m.index != k:
+            raise SweepError(f"{m.describe()}: members must be numbered 0, 1, ... in order (expected {k})")
+        if not (0 <= m.angle < 90):
+            raise SweepError(f"{m.describe()}: angle {m.angle!r} must lie in [0, 90) degrees from the normal")
+        if not (m.speed > 0 and np.isfinite(m.speed)):
+            raise SweepError(f"{m.describe()}: speed {m.speed!r} must be > 0 (m/s)")
+        r = m.projectile_radius
+        if r is not None and not (r > 0 and np.isfinite(r)):
+            raise SweepError(f"{m.describe()}: projectile radius {r!r} must be > 0 (m)")
+    same = {(m.angle, m.speed, m.seed, m.projectile_radius) for m in members}
+    if len(same) != len(members):
+        raise SweepError("two members have the same angle, speed, seed and projectile radius")
 
 
 def resume(out_dir: str, *, progress: bool = True) -> dict:
@@ -273,7 +341,8 @@ def resume(out_dir: str, *, progress: bool = True) -> dict:
     return _run(text, spec, out_dir, progress)
 
 
-def _barrier(name: str) -> None:
+def barrier(name: str) -> None:
+    """Wait for every process of a ``jax.distributed`` run (nothing with one process)."""
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -298,7 +367,7 @@ def _run(text: str, spec: dict, out_dir: str, progress: bool) -> dict:
             try:
                 row = _run_member(text, m, out_dir, phase, diameters, progress)
             except Exception as exc:  # a member's failure must not take the finished members with it
-                msg = f"{m.describe()} in {_member_dir(out_dir, m)}: {type(exc).__name__}: {exc}"
+                msg = f"{m.describe()} in {member_dir(out_dir, m)}: {type(exc).__name__}: {exc}"
                 say(f"[{k + 1}/{len(todo)}] FAILED: {msg}")
                 failed.append(msg)
                 continue
@@ -306,7 +375,7 @@ def _run(text: str, spec: dict, out_dir: str, progress: bool) -> dict:
             say(f"[{k + 1}/{len(todo)}] {m.describe()}: M_LR/M_tot = {row['M_LR_over_M_tot']:.4f}, "
                 f"M_LF/M_tot = {row['M_LF_over_M_tot']:.4f}, {row['bodies']} bodies, {row['wall_s']:.1f} s; "
                 f"process memory {_resident_mib():.0f} MiB (peak {_peak_mib():.0f} MiB)")
-        _barrier("jaxsph ensemble: members")
+        barrier("jaxsph ensemble: members")
         rows = [r for r in (_read_member(out_dir, m) for m in members) if r is not None]
         if jax.process_index() == 0 and rows:
             write_tables(out_dir, spec, rows)
@@ -356,12 +425,12 @@ def _peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
 
 
-def _member_dir(out_dir: str, m: Member) -> str:
+def member_dir(out_dir: str, m: Member) -> str:
     return os.path.join(out_dir, "members", m.name)
 
 
 def _member_file(out_dir: str, m: Member) -> str:
-    return os.path.join(_member_dir(out_dir, m), "member.json")
+    return os.path.join(member_dir(out_dir, m), "member.json")
 
 
 def _read_member(out_dir: str, m: Member) -> dict | None:
@@ -373,7 +442,7 @@ def _read_member(out_dir: str, m: Member) -> dict | None:
 
 
 def _run_member(text: str, m: Member, out_dir: str, phase: str, diameters, progress: bool) -> dict:
-    mdir = _member_dir(out_dir, m)
+    mdir = member_dir(out_dir, m)
     mtext = member_text(text, m)
     cfg = _config.loads(mtext)
     again = os.path.isdir(mdir) and bool(io.snapshots(mdir))
@@ -387,7 +456,8 @@ def _run_member(text: str, m: Member, out_dir: str, phase: str, diameters, progr
 
         runner.run(cfg, mtext, mdir, progress=progress, resume=again)
         analysis.analyze_run(mdir, **_model.post_inputs(cfg))
-    row = member_row(m, mdir, phase, diameters, time.perf_counter() - wall)
+    r_p = projectile_body(tomllib.loads(mtext)).get("radius", float("nan"))
+    row = member_row(m, mdir, phase, diameters, time.perf_counter() - wall, r_p)
     io.write_json(_member_file(out_dir, m), row)
     return row
 
@@ -396,18 +466,20 @@ def _run_member(text: str, m: Member, out_dir: str, phase: str, diameters, progr
 
 def write_tables(out_dir: str, spec: dict, rows: list[dict]) -> None:
     """ensemble.csv, ensemble.json and the figures from the finished members' rows."""
-    rows = sorted(rows, key=lambda r: r["member"])
+    rows = sorted(({"projectile_radius_m": float("nan"), **r} for r in rows), key=lambda r: r["member"])
     diameters = spec["sfd_diameters_m"]
     cols = list(COLUMNS[:-1]) + [n_above_column(D) for D in diameters] + ["wall_s"]
     io.write_csv(os.path.join(out_dir, "ensemble.csv"), rows, cols)
-    stats = [c for c in cols if c not in ("member", "angle_deg", "speed_m_s", "seed", "wall_s")]
+    stats = [c for c in cols if c not in ("member", "angle_deg", "speed_m_s", "seed", "projectile_radius_m",
+                                          "wall_s")]
     spread = []
-    for speed in spec["speeds_m_s"]:
+    for speed, r_p in _lines(rows):
         for angle in spec["angles_deg"]:
-            sel = [r for r in rows if r["angle_deg"] == angle and r["speed_m_s"] == speed]
+            sel = [r for r in rows if r["angle_deg"] == angle and _line(r) == (speed, r_p)]
             if not sel:
                 continue
-            entry = {"angle_deg": angle, "speed_m_s": speed, "seeds": [r["seed"] for r in sel]}
+            entry = {"angle_deg": angle, "speed_m_s": speed, "projectile_radius_m": r_p,
+                     "seeds": [r["seed"] for r in sel]}
             for c in stats:
                 v = np.asarray([r[c] for r in sel], np.float64)
                 ok = v[np.isfinite(v)]
@@ -422,6 +494,17 @@ def write_tables(out_dir: str, spec: dict, rows: list[dict]) -> None:
     _plots(out_dir, spec, rows)
 
 
+def _line(row: dict) -> tuple:
+    """(speed, projectile radius): the members that differ only in angle and seed; rows written before
+    the projectile radius was a column count as one radius."""
+    r_p = row.get("projectile_radius_m", float("nan"))
+    return row["speed_m_s"], (float(r_p) if np.isfinite(r_p) else None)
+
+
+def _lines(rows: list[dict]) -> list[tuple]:
+    return _unique(_line(r) for r in sorted(rows, key=lambda r: r["member"]))
+
+
 def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     from jaxsph.plotting import pyplot, save_figure
 
@@ -431,10 +514,12 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j, speed in enumerate(spec["speeds_m_s"]):
+    lines = _lines(rows)
+    for j, (speed, r_p) in enumerate(lines):
         c = colours[j % len(colours)]
+        size = f", projectile {r_p:.3g} m" if len({r for _, r in lines}) > 1 else ""
         for ax, key in zip(axes, ("M_LR_over_M_tot", "M_LF_over_M_tot")):
-            pts = [(r["angle_deg"], r[key]) for r in rows if r["speed_m_s"] == speed]
+            pts = [(r["angle_deg"], r[key]) for r in rows if _line(r) == (speed, r_p)]
             if not pts:
                 continue
             a, v = np.asarray(pts).T
@@ -444,7 +529,7 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
             lo = [mean[i] - np.min(v[a == x]) for i, x in enumerate(ang)]
             hi = [np.max(v[a == x]) - mean[i] for i, x in enumerate(ang)]
             ax.errorbar(ang, mean, yerr=[lo, hi], fmt="o-", color=c, capsize=3,
-                        label=f"jaxsph {speed:g} m/s (mean, min-max over {len(spec['seeds'])} seed(s))")
+                        label=f"jaxsph {speed:g} m/s{size} (mean, min-max over {len(spec['seeds'])} seed(s))")
     near = abs(np.log(D_target / 100e3)) <= np.log(DURDA_SCALE)
     if near and spec["phase"] == "all":
         for j, speed in enumerate(spec["speeds_m_s"]):
@@ -470,7 +555,7 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     for r in rows:
         m = Member(r["member"], r["angle_deg"], r["speed_m_s"], r["seed"])
         table_name = "bodies.csv" if spec["phase"] == "all" else "fragments.csv"
-        path = os.path.join(_member_dir(out_dir, m), table_name)
+        path = os.path.join(member_dir(out_dir, m), table_name)
         if not os.path.exists(path):
             continue
         d = np.sort(_bodies_table(path)["diameter_m"])[::-1] / D_target
@@ -483,5 +568,5 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     save_figure(fig, os.path.join(out_dir, "sfds.png"))
 
 
-__all__ = ["Member", "grid", "member_text", "member_row", "sfd_slope", "sweep", "resume", "write_tables",
-           "SweepError", "PHASES", "COLUMNS"]
+__all__ = ["Member", "grid", "member_text", "member_row", "projectile_body", "sfd_slope", "sweep", "start",
+           "resume", "member_dir", "barrier", "write_tables", "SweepError", "PHASES", "COLUMNS"]
