@@ -73,8 +73,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", args.precision == "float64")
 
     from jaxsph.impact import config
-    from jaxsph.impact.model import model_of, plan, stepper_of
-    from jaxsph.impact.scenario import build
+    from jaxsph.impact.model import model_of, plan, scene_of, stepper_of
     from jaxsph.sph import neighbors
     from jaxsph.sph.engine import Adaptive
     from jaxsph.sph.simulate import simulate
@@ -85,8 +84,7 @@ def main(argv=None):
     cfg = config.loads(text)
     p = plan(cfg, text)
     dtype = np.float64 if args.precision == "float64" else np.float32
-    scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact, eta=cfg.physics.eta,
-                  max_flaws=cfg.run.max_flaws, dtype=dtype)
+    scene = scene_of(cfg, p, dtype=dtype)
     model = model_of(cfg, p.materials, float(np.max(np.asarray(scene.state.h))))
     stepper = stepper_of(cfg)
     n = scene.state.n

@@ -13,7 +13,9 @@
 #                          particle-updates/s for the hydro RHS at 1e6 on an H100-class card)
 #   seed-1e5.txt           the seed case at 1e5 target particles for 0.05 s, float64 (bench_impact.py)
 #   gradient.txt           one loss + gradient against the forward run (bench_gradient.py)
-# Budget: ~10 minutes on an H100 (most of it compilation); each step has its own timeout.
+#   lockstep.txt           8 impacts of 1e4 particles stepped as one batch against one after another
+#                          (bench_lockstep.py; issue 18's target: >= 3x the sequential throughput)
+# Budget: at most 14 minutes (the sum of the steps' timeouts); it has not run on a GPU yet.
 set -uo pipefail
 OUT_DIR=${1:-${OUT:-gpu-results}}
 mkdir -p "$OUT_DIR"
@@ -50,4 +52,5 @@ step() {  # step NAME TIMEOUT_S COMMAND... : one measurement, its output to OUT_
 step rhs-hydro-solid 240 python benchmarks/bench_hydro.py --n 100000 1000000 --model both --steps 10
 step seed-1e5 240 python benchmarks/bench_impact.py --particles 100000 --end-time 0.05
 step gradient 120 python benchmarks/bench_gradient.py --particles 2000 --end-time 0.02 --steps 16 64
+step lockstep 240 python benchmarks/bench_lockstep.py --members 8 --particles 10000 --end-time 0.02
 echo "results in $OUT_DIR" >&2

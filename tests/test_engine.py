@@ -152,3 +152,91 @@ def test_experiment_starts_from_the_runs_settled_target(tmp_path):
     # the run settles in the centre-of-mass frame, the experiment in the target's: round-off apart
     assert np.max(np.abs(rho_exp - rho_run)) <= 1e-9 * rho_run.max()
     assert np.max(np.abs(np.asarray(plain.state.rho)[target] - rho_run)) > 1e-6 * rho_run.max()  # it settled
+
+
+def _stack(trees):
+    import jax
+
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
+def _member(tree, k):
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: a[k], tree)
+
+
+def _impact_members(angles, seeds, particles=200):
+    """Initial states of the seed-1km impact at ``particles`` and each (angle, seed), with their shared
+    model and stepper."""
+    from jaxsph.impact import model as impact_model, sweep
+
+    base = config.to_text(config.preset("seed-1km", particles=particles))
+    states, models = [], []
+    for k, (angle, seed) in enumerate(zip(angles, seeds)):
+        text = sweep.member_text(base, sweep.Member(k, angle, 5000.0, seed))
+        cfg = config.loads(text)
+        p = impact_model.plan(cfg, text)
+        state = impact_model.scene_of(cfg, p, dtype=np.float64).state
+        states.append(state)
+        models.append(impact_model.model_of(cfg, p.materials, float(np.max(np.asarray(state.h)))))
+    return states, models[0], impact_model.stepper_of(cfg)
+
+
+# slow: ~30 s of compilation (both policies, three members), and nothing in production uses Lockstep yet
+@pytest.mark.slow
+def test_lockstep_members_take_the_steps_they_take_alone():
+    """A batch of members stepped together (``Lockstep``: one list-rebuild decision for the batch,
+    members of unequal length masked) takes, member by member, the steps ``Adaptive`` takes alone:
+    the same accepted and rejected steps and rebuilds, the same state to round-off (a vmapped
+    program may fuse differently; 1e-12 relative is far below any physical difference after
+    ~40 steps of the projectile entering the target)."""
+    from jaxsph.sph.engine import Lockstep
+
+    states, model, stepper = _impact_members([15.0, 60.0, 45.0], [0, 1, 2])
+    specs = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=0.2, batch_size=model.batch_size)[0]
+             for s in states]
+    spec = neighbors.covering(specs)
+    lists = [neighbors.build(spec, model.space, s.x, s.h, s.active) for s in states]
+    carries = [eqx.filter_jit(stepper.init)(model, s, nl) for s, nl in zip(states, lists)]
+    t_end = jnp.asarray([0.1, 0.05, 0.1])  # member 1 stops first and idles while the others go on
+    alone = [Adaptive(steps=400).advance(model, stepper, spec, s, nl, c, 0.0, te, 0)
+             for s, nl, c, te in zip(states, lists, carries, t_end)]
+    state, nlist, carry, status = Lockstep(steps=400).advance(model, stepper, spec, _stack(states), _stack(lists),
+                                                              _stack(carries), jnp.zeros(3), t_end, jnp.zeros(3, int))
+    steps = [int(a[3].step) for a in alone]
+    assert steps[1] < steps[0] and min(steps) > 15
+    # the lists were rebuilt and steps rejected, at different steps in different members
+    assert min(int(a[3].rebuilds) for a in alone) >= 1 and sum(int(a[3].rejects) for a in alone) >= 3
+    for k, (s, nl, c, st) in enumerate(alone):
+        mine = _member(status, k)
+        assert int(st.code) == int(mine.code) == OK
+        for f in ("step", "rebuilds", "rejects"):
+            assert int(getattr(st, f)) == int(getattr(mine, f)), (k, f)
+        assert float(mine.t) == float(st.t) == float(t_end[k])
+        got = _member(state, k)
+        for name in ("x", "v", "rho", "u", "h", "S", "damage"):
+            a, b = np.asarray(getattr(s, name)), np.asarray(getattr(got, name))
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(1e-300, np.max(np.abs(a))), (k, name)
+        assert np.array_equal(np.asarray(nl.idx), np.asarray(_member(nlist, k).idx)), k
+
+
+# slow: a fresh process with four host devices compiles both policies (~40 s on 2 cores)
+@pytest.mark.slow
+def test_lockstep_sharded_over_devices_equals_its_members_alone(tmp_path):
+    """The batch's member axis placed over four (host) devices with jax.sharding: every member still
+    takes its own steps, and the final states equal the members' runs alone."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    out = subprocess.run([sys.executable, os.path.join(root, "benchmarks", "bench_lockstep.py"), "--members", "4",
+                          "--particles", "200", "--end-time", "0.1", "--shard"], env=env, capture_output=True,
+                         text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    assert row["devices"] == 4 and row["steps"] == row["steps_lockstep"] and min(row["steps"]) > 15
+    assert row["max_rel_diff"] <= 1e-12

@@ -50,7 +50,11 @@ def _fake_trials(monkeypatch, m_lr, *, radii=None):
         os.makedirs(mdir, exist_ok=True)
         with open(os.path.join(mdir, "config.toml"), "w") as f:
             f.write(sweep.member_text(text, m))
-        return {"M_LR_over_M_tot": 0.0, "M_LF_over_M_tot": 0.0, "bodies": 1, "wall_s": 0.0}
+        row = {**{c: 0.0 for c in sweep.COLUMNS}, **{sweep.n_above_column(D): 0 for D in diameters},
+               "member": m.index, "angle_deg": m.angle, "speed_m_s": m.speed, "seed": m.seed,
+               "projectile_radius_m": m.projectile_radius}
+        io.write_json(os.path.join(mdir, "member.json"), row)
+        return row
 
     def measure(run_dir, kind):
         with open(os.path.join(run_dir, "config.toml"), "rb") as f:
@@ -63,6 +67,7 @@ def _fake_trials(monkeypatch, m_lr, *, radii=None):
         return m_lr(q, t["radius"])
 
     monkeypatch.setattr(sweep, "_run_member", run_member)
+    monkeypatch.setattr(sweep, "_plots", lambda *a: None)  # the rounds' figures: not what is tested here
     monkeypatch.setattr(qstar, "measure", measure)
     return seen
 
@@ -106,6 +111,28 @@ def test_a_noisy_non_monotone_round_keeps_a_straddling_pair(tmp_path, monkeypatc
                            trials_per_round=3)
     assert res["bracket_final"] == pytest.approx([0.3 * 10 ** 0.25, 0.3 * 10 ** 0.5])
     assert res["M_LR_at_bracket"] == [0.7, 0.45]
+
+
+def test_a_resume_reads_the_measured_trials_back(tmp_path, monkeypatch):
+    _fake_trials(monkeypatch, lambda q, R: 1.0 / (1.0 + (q / 1.7) ** 2))
+    out = str(tmp_path / "s")
+    first = qstar.sweep("basalt", [10.0], [5000.0], out, iterations=2, particles=100)
+    csv_before = _csv(os.path.join(out, "qstar.csv"))
+
+    def no_measure(run_dir, kind):
+        raise AssertionError(f"{run_dir} measured again")
+
+    monkeypatch.setattr(qstar, "measure", no_measure)
+    assert qstar.resume(out) == first
+    assert _csv(os.path.join(out, "qstar.csv")) == csv_before
+    trial = json.loads(open(os.path.join(out, "v5000_R10", "round01", "members", "000", qstar.TRIAL_FILE)).read())
+    assert trial["q_over_ba99"] == pytest.approx(math.sqrt(0.9)) and trial["regime"] == "strength"
+
+
+def test_a_non_finite_measure_stops_the_search_naming_the_trial(tmp_path, monkeypatch):
+    _fake_trials(monkeypatch, lambda q, R: float("nan") if q > 1 else 0.9)
+    with pytest.raises(ValueError, match=r"member 001 .*M_LR/M_tot = nan \(not finite\)"):
+        qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), particles=100)
 
 
 def test_a_bracket_that_misses_is_an_error_naming_it(tmp_path, monkeypatch):
@@ -156,10 +183,14 @@ def test_cli_bad_input_names_the_flag(tmp_path, capsys):
              (["--resume", tmp_path / "nowhere"], "no request.json (not a jaxsph qstar directory)"),
              (["--resume", tmp_path, "--particles", "100", "--out", tmp_path / "c"],
               "--resume DIR takes no --particles, --out")]
+    cases += [(["--out", tmp_path / "d", "--radii", "10,10"], "--radii [10.0, 10.0]: a value is repeated"),
+              (["--out", tmp_path / "e", "--angle", "95"], "--angle = 95.0: must lie in [0, 90)"),
+              (["--out", tmp_path / "f", "--particles", "0"], "--particles = 0"),
+              (["--out", tmp_path / "g", "--iterations", "-2"], "--iterations = -2")]
     for extra, message in cases:
         assert cli.main(["qstar", "--quiet", *map(str, extra)]) == 2, extra
         assert message in capsys.readouterr().err, extra
-    assert not any((tmp_path / d).exists() for d in "abc")
+    assert not any((tmp_path / d).exists() for d in "abcdefg")  # nothing written
 
 
 # A search small enough for the slow set: 150 target particles, 3 trials (~35 s on 2 cores)

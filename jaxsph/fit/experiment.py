@@ -43,7 +43,6 @@ import dataclasses
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
@@ -51,8 +50,7 @@ from jaxtyping import Array, Float, Int
 from jaxsph.capacity import grow_until_fits
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
-from jaxsph.impact.model import model_of, plan, stabilised_target, stepper_of
-from jaxsph.impact.scenario import build
+from jaxsph.impact.model import model_of, plan, scene_of, stabilised_target, stepper_of
 from jaxsph.sph import neighbors
 from jaxsph.sph.engine import OK, NONFINITE, FixedSteps
 from jaxsph.sph.simulate import simulate
@@ -215,8 +213,7 @@ class Experiment(eqx.Module):
 
 def _geometry(cfg: Config, dtype):
     p = plan(cfg, "")
-    scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact,
-                  eta=cfg.physics.eta, max_flaws=cfg.run.max_flaws, dtype=dtype, com_frame=False)
+    scene = scene_of(cfg, p, dtype=dtype, com_frame=False)
     if cfg.run.stabilisation.crossings > 0:
         # the same settled target the production run starts from ([run.stabilisation])
         scene = dataclasses.replace(scene, state=stabilised_target(cfg, p, scene, lambda msg: None)[0])

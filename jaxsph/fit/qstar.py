@@ -27,8 +27,9 @@ round narrows the bracket (P + 1)-fold).
 
 Outputs (``out_dir``): ``request.json`` (the search's arguments, what ``--resume`` continues),
 ``vV_RR/roundNN/`` (round NN of the point at speed V and radius R: a sweep directory, each trial's
-run in ``members/NNN/``; its ``ensemble.csv`` has the sweep's columns, whose M_LR is the
-friends-of-friends body over every particle, not this module's measure), ``qstar.csv`` (one row per trial: radius, speed, q, Q, M_LR/M_tot, regime,
+run in ``members/NNN/`` with its measured M_LR/M_tot in ``qstar_trial.json``; the round's
+``ensemble.csv`` has the sweep's columns, whose M_LR is the friends-of-friends body over every
+particle, not this module's measure), ``qstar.csv`` (one row per trial: radius, speed, q, Q, M_LR/M_tot, regime,
 run directory), ``qstar.json`` (per radius: Q*_D, the BA99 value, their ratio, the particle count
 and bracket) and ``qstar.png`` (the measured Q*_D over BA99's curve).  A search killed at any point
 and resumed (``jaxsph qstar --resume DIR``) reads its finished trials back, replays the same
@@ -164,19 +165,36 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
                                 projectile_radius=law_reference.member_config(base, q)[1]) for i, q in enumerate(qs)]
         log.info("R = %g m, v = %g m/s, round %d: Q/Q*_D,BA99 = %s", radius, speed, n,
                  ", ".join(f"{q:.4g}" for q in qs))
-        if resume and os.path.exists(os.path.join(rdir, "sweep.json")):
-            _check_round(rdir, members)
-            sweep_mod.resume(rdir, progress=False)
+        # every process looks before any clears or writes (nothing of this round is written before this)
+        started = os.path.exists(os.path.join(rdir, "sweep.json"))
+        cleared = resume and not started and os.path.exists(rdir)  # killed before its sweep.json: nothing ran
+        sweep_mod.barrier("jaxsph qstar: round looked")
+        if resume and started:
+            _check_round(rdir, members, text)
+            res = sweep_mod.resume(rdir, progress=False)
         else:
-            if resume and os.path.exists(rdir):  # killed before its sweep.json: nothing of it ran
-                if jax.process_index() == 0:
-                    shutil.rmtree(rdir)
-                sweep_mod.barrier("jaxsph qstar: round cleared")
-            sweep_mod.start(text, rdir, members, phase="sph", progress=False)
+            if cleared and jax.process_index() == 0:
+                shutil.rmtree(rdir)
+            sweep_mod.barrier("jaxsph qstar: round cleared")
+            res = sweep_mod.start(text, rdir, members, phase="sph", progress=False)
+        if len(res["rows"]) != len(members):  # a trial failed on another process: stop on every one
+            raise sweep_mod.SweepError(f"{rdir}: {len(members) - len(res['rows'])} trial(s) did not finish (their "
+                                       f"errors are in ensemble.*.log); continue with jaxsph qstar --resume")
+        # process 0 measures each finished trial once and writes it beside the trial; every process reads
+        # the same numbers back, so all take the same decisions, and a resume reads instead of measuring
+        for m, q in zip(members, qs):
+            path = os.path.join(sweep_mod.member_dir(rdir, m), TRIAL_FILE)
+            if jax.process_index() == 0 and not os.path.exists(path):
+                io.write_json(path, {"q_over_ba99": q, "M_LR_over_M_tot": measure(os.path.dirname(path), kind),
+                                     "regime": kind})
+        sweep_mod.barrier("jaxsph qstar: measured")
         out = []
         for m, q in zip(members, qs):
             mdir = sweep_mod.member_dir(rdir, m)
-            value = measure(mdir, kind)
+            with open(os.path.join(mdir, TRIAL_FILE), encoding="utf-8") as f:
+                value = float(json.load(f)["M_LR_over_M_tot"])
+            if not math.isfinite(value):
+                raise sweep_mod.SweepError(f"{m.describe()} in {mdir}: M_LR/M_tot = {value} (not finite)")
             trials.append(Trial(radius, speed, q, q * qs_ba99, value, kind, mdir))
             log.info("R = %g m, v = %g m/s: Q/Q*_D,BA99 = %.4g -> M_LR/M_tot = %.4f (%s regime)", radius, speed, q,
                      value, kind)
@@ -208,9 +226,13 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
             "ratio_to_ba99": q_star, "within_factor_1p5": bool(1 / 1.5 <= q_star <= 1.5)}
 
 
-def _check_round(rdir: str, members: list) -> None:
+def _check_round(rdir: str, members: list, text: str) -> None:
     with open(os.path.join(rdir, "sweep.json"), encoding="utf-8") as f:
-        had = [sweep_mod.Member(**m) for m in json.load(f)["members"]]
+        spec = json.load(f)
+    had = [sweep_mod.Member(**m) for m in spec["members"]]
+    if spec.get("config_sha256") != sweep_mod.digest(text):
+        raise _config.ConfigError(f"--resume: {rdir}'s trials were run with another trial config than this "
+                                  f"Q*_D search builds (its config.toml differs); not a round of this search")
     if had != members:
         raise _config.ConfigError(f"--resume: {rdir} holds other trials than this Q*_D search would run "
                                   f"({[m.projectile_radius for m in had]} m against "
@@ -218,6 +240,7 @@ def _check_round(rdir: str, members: list) -> None:
 
 
 REQUEST = "request.json"  # the search's own arguments: what --resume continues
+TRIAL_FILE = "qstar_trial.json"  # beside a trial's member.json: its q and measured M_LR/M_tot
 
 
 def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
@@ -232,9 +255,13 @@ def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
     for v in speeds:
         if not (v > 0 and math.isfinite(v)):
             raise _config.ConfigError(f"--speeds: {v!r} is not a positive speed (m/s)")
+    for flag, vals in (("--radii", radii), ("--speeds", speeds)):
+        if len({_point_name(x) for x in vals}) != len(vals):
+            raise _config.ConfigError(f"{flag} {vals}: a value is repeated")
     for v in speeds:
         energetics.qstar_law(material, v)  # a material without a BA99 law fails here, before any run
     check_bracket(kw.get("bracket", (0.3, 3.0)))
+    _check_trials(material, radii, speeds, kw)
     # resolved now, so that a resume with another number of processes replays the same rounds
     kw["trials_per_round"] = check_rounds(kw.get("iterations", 4), kw.get("trials_per_round"))[1]
     request = {"version": __version__, "material": material, "radii_m": radii, "speeds_m_s": speeds,
@@ -270,8 +297,8 @@ def _search(request: dict, out_dir: str, *, resume: bool) -> list[dict]:
     for v in request["speeds_m_s"]:
         for r in request["radii_m"]:
             try:
-                results.append(find_qstar(material, r, v, os.path.join(out_dir, f"v{v:g}_R{r:g}"), trials=trials,
-                                          resume=resume, **kw))
+                results.append(find_qstar(material, r, v, os.path.join(out_dir, f"v{_point_name(v)}_R{_point_name(r)}"),
+                                          trials=trials, resume=resume, **kw))
             except _config.ConfigError as e:
                 if str(e).startswith("--resume"):
                     raise
@@ -286,6 +313,31 @@ def _search(request: dict, out_dir: str, *, resume: bool) -> list[dict]:
     if missed:
         raise _config.ConfigError("; ".join(missed) + f" (the other points are in {out_dir}/qstar.json)")
     return results
+
+
+def _point_name(x: float) -> str:
+    return f"{x:.12g}"
+
+
+def _check_trials(material: str, radii, speeds, kw: dict) -> None:
+    """The flags every trial config takes, checked (naming the flag) and each point's trial config
+    validated, before anything is written."""
+    angle = kw.get("angle", 45.0)
+    if not (isinstance(angle, (int, float)) and 0 <= angle < 90):
+        raise _config.ConfigError(f"--angle = {angle!r}: must lie in [0, 90) degrees from the surface normal")
+    for flag, key in (("--particles", "particles"), ("--projectile-particles", "projectile_particles")):
+        n = kw.get(key, 1)
+        if not (isinstance(n, int) and n >= 1):
+            raise _config.ConfigError(f"{flag} = {n!r}: give a whole number of particles >= 1")
+    for v in speeds:
+        for r in radii:
+            raw, _ = trial_config(material, r, v, angle, 1.0, particles=kw.get("particles", 2000),
+                                  projectile_particles=kw.get("projectile_particles", 30),
+                                  gravity=regime(material, r, v)[0] == "gravity", seed=kw.get("seed", 0))
+            try:
+                _config.validate(raw)
+            except _config.ConfigError as e:
+                raise _config.ConfigError(f"the trial config at R = {r:g} m, v = {v:g} m/s: {e}") from None
 
 
 def _write(out_dir: str, trials: list[Trial], results: list[dict]) -> None:

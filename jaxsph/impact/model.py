@@ -18,7 +18,7 @@ from jaxsph import io
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
 from jaxsph.impact.hydrostatic import stabilise
-from jaxsph.impact.scenario import Body, Impact
+from jaxsph.impact.scenario import Body, Impact, Scene, build
 from jaxsph.kernels import CubicSpline
 from jaxsph.materials.library import MaterialSet, material
 from jaxsph.post import energetics
@@ -151,6 +151,14 @@ def plan(cfg: Config, text: str) -> Plan:
                                 main_mat.rho0, main.material, impact.angle)
     return Plan(cfg, text, mats, bodies, impact, t_end, auto, outs, crossing_time(main, main_mat), en)
 
+
+def scene_of(cfg: Config, p: Plan, *, dtype=None, com_frame: bool = True) -> Scene:
+    """The run's initial particles, as laid out (before any stabilisation): the plan's bodies and impact
+    with the run's seed, eta, flaw capacity and precision (``dtype`` overrides it)."""
+    if dtype is None:
+        dtype = np.float64 if cfg.run.precision == "float64" else np.float32
+    return build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact, eta=cfg.physics.eta,
+                 max_flaws=cfg.run.max_flaws, dtype=dtype, com_frame=com_frame)
 
 
 def stabilised_target(cfg: Config, p: Plan, scene, log) -> tuple[ParticleState, dict]:

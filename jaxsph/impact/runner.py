@@ -51,10 +51,9 @@ from jaxsph.formats import xdmf
 from jaxsph.logs import Progress, log_to, logger as log
 from jaxsph.impact import config as _config
 from jaxsph.impact.config import Config
-from jaxsph.impact.model import Plan, model_of, plan, stabilised_target, stepper_of
+from jaxsph.impact.model import Plan, model_of, plan, scene_of, stabilised_target, stepper_of
 from jaxsph import gravity as _gravity
 from jaxsph.sph import neighbors
-from jaxsph.impact.scenario import build
 from jaxsph.sph.simulate import simulate
 from jaxsph.state import ParticleState
 
@@ -193,9 +192,7 @@ def _resumed(out_dir: str, name: str, diag_path: str) -> _Start:
 
 
 def _fresh(cfg: Config, text: str, p: Plan, out_dir: str) -> _Start:
-    dtype = np.float64 if cfg.run.precision == "float64" else np.float32
-    scene = build(p.bodies, p.materials, jax.random.key(cfg.run.seed), impact=p.impact,
-                  eta=cfg.physics.eta, max_flaws=cfg.run.max_flaws, dtype=dtype)
+    scene = scene_of(cfg, p)
     state, body = scene.state, scene.body
     stabilised = None
     if cfg.run.stabilisation.crossings > 0:

@@ -12,7 +12,8 @@ Sweep directory::
                              outcome.json / summary.json and run.log
     DIR/members/NNN/member.json   the member's row, written last: a member is finished when it exists
     DIR/ensemble.csv         one row per finished member (:data:`COLUMNS` and N(>D) at the chosen D)
-    DIR/ensemble.json        the spread over flaw seeds at each (angle, speed), the columns' meaning
+    DIR/ensemble.json        the spread over flaw seeds at each (angle, speed, projectile radius), the columns'
+                             meaning
     DIR/ensemble.png         M_LR/M_tot and M_LF/M_tot against angle, seed-to-seed spread, Durda et al.
                              (2007)'s runs where the target is within a factor 3 of their D = 100 km
     DIR/sfds.png             every member's cumulative SFD over D / D_target
@@ -67,7 +68,7 @@ COLUMN_DOC = {
     "speed_m_s": "impact speed [m/s]",
     "seed": "jax.random seed of the lattice jitter and the Weibull flaws",
     "projectile_radius_m": "the projectile's radius [m] (the config's unless the sweep sets it; NaN for an "
-                           "ellipsoid)",
+                           "ellipsoid or a source body)",
     "M_LR_over_M_tot": "largest remnant / colliding mass (phase all: after reaccumulation, vapour left out at the "
                        "handoff counted in M_tot; phase sph: largest friends-of-friends body at the end of the "
                        "fragmentation phase)",
@@ -233,7 +234,8 @@ def n_above_column(D: float) -> str:
 
 # -- the sweep ---------------------------------------------------------------------------------------
 
-def _sha(text: str) -> str:
+def digest(text: str) -> str:
+    """The SHA-256 of a config text, as sweep.json records it (``config_sha256``)."""
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -284,11 +286,14 @@ def start(text: str, out_dir: str, members: Sequence[Member], *, phase: str = "a
     if cfg.impact is None:
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
     if any(m.projectile_radius is not None for m in members):
-        projectile_body(tomllib.loads(text))  # the body they size exists
+        body = projectile_body(tomllib.loads(text))
+        if body.get("radius") is None:
+            raise SweepError(f"bodies: the projectile {body.get('name')!r} has no radius (an ellipsoid or a source "
+                             "body): a member cannot set its radius")
     spec = {"version": __version__, "phase": phase,
             "angles_deg": _unique(m.angle for m in members), "speeds_m_s": _unique(m.speed for m in members),
             "seeds": _unique(m.seed for m in members),
-            "sfd_diameters_m": sfd_diameters(cfg, text, diameters), "config_sha256": _sha(text),
+            "sfd_diameters_m": sfd_diameters(cfg, text, diameters), "config_sha256": digest(text),
             "members": [dataclasses.asdict(m) for m in members]}
     if os.path.exists(out_dir) and (not os.path.isdir(out_dir) or os.listdir(out_dir)):
         raise SweepError(f"--out {out_dir!r} already exists and is not an empty directory; continue a sweep "
@@ -335,7 +340,7 @@ def resume(out_dir: str, *, progress: bool = True) -> dict:
         text = f.read()
     with open(paths[1], encoding="utf-8") as f:
         spec = json.load(f)
-    if spec.get("config_sha256") != _sha(text):
+    if spec.get("config_sha256") != digest(text):
         raise SweepError(f"--resume {out_dir!r}: config.toml was changed after the sweep started (its sha256 "
                          f"differs from sweep.json's config_sha256); a changed config is a new sweep")
     return _run(text, spec, out_dir, progress)
@@ -466,7 +471,7 @@ def _run_member(text: str, m: Member, out_dir: str, phase: str, diameters, progr
 
 def write_tables(out_dir: str, spec: dict, rows: list[dict]) -> None:
     """ensemble.csv, ensemble.json and the figures from the finished members' rows."""
-    rows = sorted(({"projectile_radius_m": float("nan"), **r} for r in rows), key=lambda r: r["member"])
+    rows = sorted((_with_radius(out_dir, r) for r in rows), key=lambda r: r["member"])
     diameters = spec["sfd_diameters_m"]
     cols = list(COLUMNS[:-1]) + [n_above_column(D) for D in diameters] + ["wall_s"]
     io.write_csv(os.path.join(out_dir, "ensemble.csv"), rows, cols)
@@ -494,10 +499,23 @@ def write_tables(out_dir: str, spec: dict, rows: list[dict]) -> None:
     _plots(out_dir, spec, rows)
 
 
+def _with_radius(out_dir: str, row: dict) -> dict:
+    """The row with its projectile radius: a row written before that was a column (a sweep resumed
+    across the change) takes it from its member's config.toml."""
+    if "projectile_radius_m" in row:
+        return row
+    r_p = float("nan")
+    try:
+        with open(os.path.join(out_dir, "members", f"{int(row['member']):03d}", "config.toml"), "rb") as f:
+            r_p = float(projectile_body(tomllib.load(f)).get("radius") or float("nan"))
+    except (OSError, SweepError, tomllib.TOMLDecodeError):
+        pass
+    return {**row, "projectile_radius_m": r_p}
+
+
 def _line(row: dict) -> tuple:
-    """(speed, projectile radius): the members that differ only in angle and seed; rows written before
-    the projectile radius was a column count as one radius."""
-    r_p = row.get("projectile_radius_m", float("nan"))
+    """(speed, projectile radius): the members that differ only in angle and seed."""
+    r_p = row["projectile_radius_m"]
     return row["speed_m_s"], (float(r_p) if np.isfinite(r_p) else None)
 
 
@@ -517,7 +535,7 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     lines = _lines(rows)
     for j, (speed, r_p) in enumerate(lines):
         c = colours[j % len(colours)]
-        size = f", projectile {r_p:.3g} m" if len({r for _, r in lines}) > 1 else ""
+        size = f", projectile {r_p:.3g} m" if r_p is not None and len({r for _, r in lines}) > 1 else ""
         for ax, key in zip(axes, ("M_LR_over_M_tot", "M_LF_over_M_tot")):
             pts = [(r["angle_deg"], r[key]) for r in rows if _line(r) == (speed, r_p)]
             if not pts:

@@ -29,6 +29,10 @@ bad step costs:
   first bad step the state freezes at the last good one and ``Status.code``
   says why, so the same driver can re-allocate and go on.
 
+:class:`Lockstep` is :class:`Adaptive` for a batch of members (a leading axis on the state) in one
+loop, with the list-rebuild decision made once for the batch, for accelerators; no driver uses it
+yet (``jaxsph ensemble`` runs its members one after another, which is faster on a CPU).
+
 Both report one :class:`Status`.  The codes are :data:`OK`, :data:`OVERFLOW`,
 :data:`NONFINITE`, :data:`DT_TOO_SMALL` and :data:`STALE` (a fixed-step list
 that went stale even when rebuilt: a particle crosses its skin in one step).
@@ -130,6 +134,41 @@ class Policy(eqx.Module):
         raise NotImplementedError
 
 
+def _wants_list(model: Model, state: ParticleState, nlist: NeighborList, force) -> Bool[Array, ""]:
+    """Whether :class:`Adaptive` rebuilds the list before its next step: mostly used up, or forced
+    (the last step from this list went stale)."""
+    return force | (neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT)
+
+
+def _adaptive_step(model: Model, stepper: Stepper, dt_min, t_end, c, nlist: NeighborList, stale):
+    """One step of :class:`Adaptive` from the loop carry ``c`` with the list ``nlist`` (fresh where
+    ``stale``): the step taken, judged, and accepted or rejected; returns the next carry."""
+    state, _, carry, st, force, cap = c
+    # The physical criteria need not bound |v| dt (OpenSPH's Courant step uses the sound speed
+    # only), so a fast particle could leave even a fresh list stale in one step and the redo
+    # below would repeat forever: cap the step at the list's own budget, and halve the cap
+    # whenever a step from a fresh list still goes stale (an acceleration the cap did not see).
+    limit = jnp.minimum(jnp.minimum(t_end - st.t, cap), crossing(state, nlist.budget))
+    new, new_carry, dt, accepted = stepper.step(model, state, nlist, carry, limit)
+    valid, allfin, bad = _judge(model, nlist, new)
+    ok = accepted & valid & allfin & ~nlist.overflow
+    code = jnp.where(nlist.overflow, OVERFLOW, jnp.where(~allfin, NONFINITE, OK)).astype(jnp.int32)
+    code = jnp.where((code == OK) & (dt <= dt_min) & (st.t + dt < t_end), DT_TOO_SMALL, code).astype(jnp.int32)
+    state = _select(ok, new, state)
+    # a step the adaptive controller rejected still brings its smaller proposal
+    carry = _select(ok | (~accepted & valid & allfin & ~nlist.overflow), new_carry, carry)
+    st = Status(t=jnp.where(ok, _end_time(st.t, dt, t_end), st.t), step=st.step + ok.astype(st.step.dtype),
+                dt=jnp.where(ok, dt, st.dt), code=code, bad=bad,
+                rebuilds=st.rebuilds + stale.astype(st.rebuilds.dtype),
+                rejects=st.rejects + (~ok).astype(st.rejects.dtype))
+    cap = jnp.where(ok, jnp.inf, jnp.where(stale & ~valid, 0.5 * dt, cap)).astype(cap.dtype)
+    return state, nlist, carry, st, ~valid, cap
+
+
+def _adaptive_start(state, nlist, carry, t, step0):
+    return (state, nlist, carry, Status.start(t, step0), jnp.array(False), jnp.full((), jnp.inf, t.dtype))
+
+
 class Adaptive(Policy):
     """Production stepping: at most ``steps`` steps per call, bad steps rejected and retried."""
 
@@ -143,36 +182,73 @@ class Adaptive(Policy):
         step0 = jnp.asarray(step0, jnp.int32)
 
         def cond(c):
-            state, nlist, carry, st, force, cap = c
+            st = c[3]
             return (st.t < t_end) & (st.code == OK) & (st.step - step0 < self.steps)
 
         def body(c):
             state, nlist, carry, st, force, cap = c
-            stale = force | (neighbors.staleness(nlist, model.space, state.x, state.h) > REBUILD_AT)
+            stale = _wants_list(model, state, nlist, force)
             nlist = _list_for(model, spec, state, nlist, stale)
-            # The physical criteria need not bound |v| dt (OpenSPH's Courant step uses the sound speed
-            # only), so a fast particle could leave even a fresh list stale in one step and the redo
-            # below would repeat forever: cap the step at the list's own budget, and halve the cap
-            # whenever a step from a fresh list still goes stale (an acceleration the cap did not see).
-            limit = jnp.minimum(jnp.minimum(t_end - st.t, cap), crossing(state, nlist.budget))
-            new, new_carry, dt, accepted = stepper.step(model, state, nlist, carry, limit)
-            valid, allfin, bad = _judge(model, nlist, new)
-            ok = accepted & valid & allfin & ~nlist.overflow
-            code = jnp.where(nlist.overflow, OVERFLOW, jnp.where(~allfin, NONFINITE, OK)).astype(jnp.int32)
-            code = jnp.where((code == OK) & (dt <= self.dt_min) & (st.t + dt < t_end), DT_TOO_SMALL,
-                             code).astype(jnp.int32)
-            state = _select(ok, new, state)
-            # a step the adaptive controller rejected still brings its smaller proposal
-            carry = _select(ok | (~accepted & valid & allfin & ~nlist.overflow), new_carry, carry)
-            st = Status(t=jnp.where(ok, _end_time(st.t, dt, t_end), st.t), step=st.step + ok.astype(st.step.dtype),
-                        dt=jnp.where(ok, dt, st.dt), code=code, bad=bad,
-                        rebuilds=st.rebuilds + stale.astype(st.rebuilds.dtype),
-                        rejects=st.rejects + (~ok).astype(st.rejects.dtype))
-            cap = jnp.where(ok, jnp.inf, jnp.where(stale & ~valid, 0.5 * dt, cap)).astype(cap.dtype)
-            return state, nlist, carry, st, ~valid, cap
+            return _adaptive_step(model, stepper, self.dt_min, t_end, c, nlist, stale)
 
-        c0 = (state, nlist, carry, Status.start(t, step0), jnp.array(False), jnp.full((), jnp.inf, t.dtype))
-        state, nlist, carry, st, _, _ = jax.lax.while_loop(cond, body, c0)
+        state, nlist, carry, st, _, _ = jax.lax.while_loop(cond, body, _adaptive_start(state, nlist, carry, t, step0))
+        return state, nlist, carry, st
+
+
+def _select_members(pred, a, b):
+    """Member by member (the leading axis): ``a`` where ``pred``, else ``b``."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred.reshape(pred.shape + (1,) * (x.ndim - 1)), x, y),
+                                  a, b)
+
+
+class Lockstep(Policy):
+    """:class:`Adaptive` stepping of a batch of members in one loop, for accelerators.
+
+    ``state``, ``nlist``, ``carry``, ``t``, ``t_end`` and ``step0`` carry a leading member axis (the
+    members share ``model``, ``stepper`` and ``spec``: equal shapes and capacities); each member
+    takes exactly the steps :class:`Adaptive` would take for it alone.  What vmapping
+    ``Adaptive.advance`` would get wrong is the list rebuild: its ``cond`` on a batched predicate
+    becomes a ``select``, so every member would rebuild at every step.  Here the decision is made
+    once per step for the batch -- when any live member's list is stale, every member's list is
+    built in one vmapped build and only the stale members take theirs -- so a rebuild costs the
+    batch one build, and a member's list is still rebuilt exactly when its own is stale.  Members
+    that reach their ``t_end``, stop with a code, or use up their ``steps`` idle (masked) until the
+    last member of the call is done; the loop ends when none is live.  Returns the batched
+    ``(state, nlist, carry, Status)``.
+
+    On a CPU the batch is slower than the members one after another (each member waits for the
+    slowest, and XLA:CPU gains nothing from the wider arrays; BENCHMARKS.md), which is why
+    ``jaxsph ensemble`` runs its members sequentially there.
+    """
+
+    steps: int = eqx.field(static=True, default=200)
+    dt_min: float = 0.0
+
+    @eqx.filter_jit
+    def advance(self, model, stepper, spec, state, nlist, carry, t, t_end, step0):
+        t = jnp.asarray(t, state.x.dtype)
+        t_end = jnp.broadcast_to(jnp.asarray(t_end, t.dtype), t.shape)
+        step0 = jnp.broadcast_to(jnp.asarray(step0, jnp.int32), t.shape)
+
+        def live(c):
+            st = c[3]
+            return (st.t < t_end) & (st.code == OK) & (st.step - step0 < self.steps)
+
+        def body(c):
+            state, nlist, carry, st, force, cap = c
+            on = live(c)
+            stale = on & jax.vmap(lambda s, nl, f: _wants_list(model, s, nl, f))(state, nlist, force)
+
+            def build_all():
+                return jax.vmap(lambda s: neighbors.build(spec, model.space, s.x, s.h, s.active))(state)
+
+            nlist = _select_members(stale, jax.lax.cond(jnp.any(stale), build_all, lambda: nlist), nlist)
+            new = jax.vmap(lambda c, nl, s, te: _adaptive_step(model, stepper, self.dt_min, te, c, nl, s))(
+                (state, nlist, carry, st, force, cap), nlist, stale, t_end)
+            return _select_members(on, new, c)
+
+        c0 = jax.vmap(_adaptive_start)(state, nlist, carry, t, step0)
+        state, nlist, carry, st, _, _ = jax.lax.while_loop(lambda c: jnp.any(live(c)), body, c0)
         return state, nlist, carry, st
 
 
@@ -284,5 +360,5 @@ class FixedSteps(Policy):
         return state, nlist, carry, st
 
 
-__all__ = ["Policy", "Adaptive", "FixedSteps", "Status", "OK", "OVERFLOW", "NONFINITE", "DT_TOO_SMALL", "STALE",
+__all__ = ["Policy", "Adaptive", "Lockstep", "FixedSteps", "Status", "OK", "OVERFLOW", "NONFINITE", "DT_TOO_SMALL", "STALE",
            "REBUILD_AT", "crossing"]

@@ -480,5 +480,25 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     return spec, nl
 
 
+def covering(specs) -> CellListSpec:
+    """One spec at least as large as each of ``specs`` in every capacity and grid axis, so that the
+    members of a batch (``engine.Lockstep``) share one compiled program.  A larger open-axis grid or
+    capacity is still exact (cells stay at least one cutoff wide; only the work grows); a periodic
+    grid too fine for a member is flagged as overflow by its build, as always."""
+    specs = list(specs)
+    if not specs:
+        raise ValueError("covering: no specs")
+    first = specs[0]
+    for s in specs[1:]:
+        if (s.skin_fraction, s.batch_size, s.cells_per_cutoff) != (first.skin_fraction, first.batch_size,
+                                                                     first.cells_per_cutoff):
+            raise ValueError(f"covering: specs differ in skin, batch size or cells per cutoff: {first} and {s}")
+    return dataclasses.replace(first, grid=tuple(max(g) for g in zip(*(s.grid for s in specs))),
+                               range_capacity=max(s.range_capacity for s in specs),
+                               max_neighbors=max(s.max_neighbors for s in specs),
+                               isolated_capacity=max(s.isolated_capacity for s in specs),
+                               wide_capacity=max(s.wide_capacity for s in specs))
+
+
 __all__ = ["CellListSpec", "NeighborList", "build", "allocate", "longest_range", "max_count", "staleness",
-           "grid_shape"]
+           "grid_shape", "covering"]
