@@ -2,7 +2,7 @@
 particle-updates per second and peak memory (issue 4).
 
     python benchmarks/bench_impact.py --particles 20000 [--precision float32] [--end-time 1.25]
-        [--stress-limit 0.5] [--out DIR] [--compile-cache DIR]
+        [--stress-limit 0.5] [--out DIR] [--compile-cache DIR] [--skip-analysis]
 
 The run is ``jaxsph run --preset seed-1km`` with the given overrides (the
 default end is the preset's automatic criterion: damage settled, see
@@ -37,6 +37,9 @@ def main(argv=None):
                     help="override a config key (TOML value), e.g. --set physics.damage_limit=0")
     ap.add_argument("--out", help="run directory (default: a temporary one)")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--skip-analysis", action="store_true", dest="skip_analysis",
+                    help="no fragment analysis at the end (its bound-mass potential is a direct sum over the "
+                         "largest clump: hours at 1e6 particles)")
     ap.add_argument("--compile-cache", dest="compile_cache", metavar="DIR",
                     help="keep compiled programs in DIR (jaxsph.compile_cache; run twice to see a warm start)")
     args = ap.parse_args(argv)
@@ -74,13 +77,14 @@ def main(argv=None):
               "compile_cache": args.compile_cache,
               "largest_remnant_fof_fraction": None, "bound_mass_fraction": None, "machine": f"{platform.node()} {platform.processor()} "
                                                           f"{os.cpu_count()} cores", "out": out}
-    from jaxsph.impact.model import run_inputs
-    from jaxsph.post import analysis
+    if not args.skip_analysis:
+        from jaxsph.impact.model import run_inputs
+        from jaxsph.post import analysis
 
-    summ = analysis.analyze_run(out, **run_inputs(out), plots=False)
-    result["largest_remnant_fof_fraction"] = summ["largest_remnant_fof_fraction"]
-    result["bound_mass_fraction"] = summ["bound_mass_fraction"]
-    result["n_fragments"] = summ["n_fragments"]
+        summ = analysis.analyze_run(out, **run_inputs(out), plots=False)
+        result["largest_remnant_fof_fraction"] = summ["largest_remnant_fof_fraction"]
+        result["bound_mass_fraction"] = summ["bound_mass_fraction"]
+        result["n_fragments"] = summ["n_fragments"]
     print(json.dumps(result, indent=2))
 
 

@@ -59,9 +59,9 @@ def main() -> None:
         if model is None:  # the members differ in angle and seed only: one model
             model = impact_model.model_of(cfg, p.materials, float(np.max(np.asarray(st.h))))
             stepper = impact_model.stepper_of(cfg)
-    spec = neighbors.covering(
+    spec = neighbors.covering(model.space, (
         neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=cfg.run.skin,
-                           batch_size=model.batch_size)[0] for s in states)
+                           batch_size=model.batch_size)[0] for s in states))
     lists = [neighbors.build(spec, model.space, s.x, s.h, s.active) for s in states]
     carries = [eqx.filter_jit(stepper.init)(model, s, nl) for s, nl in zip(states, lists)]
 
@@ -98,12 +98,17 @@ def main() -> None:
             walls[name, call] = time.perf_counter() - t0
         results[name] = r
     seq, lock = results["sequential"], results["lockstep"]
+    codes = [int(r[3].code) for r in seq] + np.asarray(lock[3].code).tolist()
+    ends = [float(r[3].t) for r in seq] + np.asarray(lock[3].t).tolist()
+    if any(codes) or min(ends) < args.end_time * (1 - 1e-9):
+        raise SystemExit(f"a member stopped early (codes {codes}, t {ends}; 1 = capacity overflow): the timings "
+                         "would mean nothing")
     steps = [int(r[3].step) for r in seq]
     steps_lock = np.asarray(lock[3].step).tolist()
     n = states[0].n
     diff = 0.0
     for k in range(B):
-        for f in ("x", "v", "rho", "u", "S", "damage"):
+        for f in ("x", "v", "rho", "u", "h", "S", "damage"):
             a = np.asarray(getattr(seq[k][0], f), np.float64)
             b = np.asarray(getattr(lock[0], f)[k], np.float64)
             diff = max(diff, float(np.max(np.abs(a - b)) / max(np.max(np.abs(a)), 1e-300)))

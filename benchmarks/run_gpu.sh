@@ -15,7 +15,7 @@
 #   gradient.txt           one loss + gradient against the forward run (bench_gradient.py)
 #   lockstep.txt           8 impacts of 1e4 particles stepped as one batch against one after another
 #                          (bench_lockstep.py; issue 18's target: >= 3x the sequential throughput)
-# Budget: at most 14 minutes (the sum of the steps' timeouts); it has not run on a GPU yet.
+# Budget: the steps' timeouts add to 14 minutes, plus the install; it has not run on a GPU yet.
 set -uo pipefail
 OUT_DIR=${1:-${OUT:-gpu-results}}
 mkdir -p "$OUT_DIR"

@@ -196,7 +196,7 @@ def test_lockstep_members_take_the_steps_they_take_alone():
     states, model, stepper = _impact_members([15.0, 60.0, 45.0], [0, 1, 2])
     specs = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=0.2, batch_size=model.batch_size)[0]
              for s in states]
-    spec = neighbors.covering(specs)
+    spec = neighbors.covering(model.space, specs)
     lists = [neighbors.build(spec, model.space, s.x, s.h, s.active) for s in states]
     carries = [eqx.filter_jit(stepper.init)(model, s, nl) for s, nl in zip(states, lists)]
     t_end = jnp.asarray([0.1, 0.05, 0.1])  # member 1 stops first and idles while the others go on

@@ -20,7 +20,8 @@ def _uniform_sphere(R=1000.0, M=1e15, a=100.0):
     return x, m
 
 
-def test_bound_mass_uses_the_clump_potential_not_a_point_mass():
+@pytest.mark.parametrize("method", ["direct", "tree"])
+def test_bound_mass_uses_the_clump_potential_not_a_point_mass(method):
     """Light particles near the centre of a uniform sphere (M, R): escape speed from radius r is
     sqrt(G M (3 R^2 - r^2) / R^3) (-> sqrt(3 G M / R) at the centre), not infinite.  Those at 0.9 of
     it are bound, those at 1.1 escape; a point mass would call both bound (v^2 < 2 G M / r)."""
@@ -44,7 +45,7 @@ def test_bound_mass_uses_the_clump_potential_not_a_point_mass():
     h = np.full(len(ma), 1.3 * 100.0)
     seed = np.zeros(len(ma), bool)
     seed[:n0] = True
-    bound, mb, it = fragments.bound_mass(xa, va, ma, seed, softening=h)
+    bound, mb, it = fragments.bound_mass(xa, va, ma, seed, softening=h, method=method)
     assert bound[:n0].all()
     assert bound[n0:].tolist() == [True, True, True, False, False, False]
     assert mb == pytest.approx(M, rel=1e-8)  # and the three slow light ones
@@ -69,6 +70,34 @@ def test_bound_mass_incremental_potential_matches_a_fresh_sum():
     V = (m[bound, None] * v[bound]).sum(0) / mb
     again = 0.5 * np.sum((v - V) ** 2, 1) + phi < 0
     np.testing.assert_array_equal(again, bound)
+
+
+def test_the_tree_potential_and_bound_mass_agree_with_the_direct_sum():
+    """The tree path of large clumps (theta = 0.5, quadrupoles): the members' potential at members and
+    non-members within the tree's measured accuracy (BENCHMARKS.md: at theta = 0.5 the acceleration's
+    RMS and worst relative errors are 1.6e-3 and 5.3e-3; the potential, one order higher in the
+    opening ratio, is held to the same bounds), and the same bound set on a clump that grows and
+    sheds members."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(0, 100.0, (3000, 3))
+    m = rng.uniform(0.5, 1.5, 3000) * 1e12
+    eps = np.full(3000, 5.0)
+    member = np.zeros(3000, bool)
+    member[300:2000] = True
+    tree = fragments._tree_potential(x, m, eps, member, G)
+    direct = fragments.clump_potential(x, m, member, softening=eps)
+    err = np.abs(tree / direct - 1.0)
+    assert np.sqrt(np.mean(err**2)) <= 1.6e-3 and err.max() <= 5.3e-3
+    x, m, v = x[:300], m[:300], rng.normal(0, 0.5, (300, 3))
+    v[:30] += 8.0
+    seed = np.zeros(300, bool)
+    seed[30:100] = True
+    b_tree, m_tree, it_tree = fragments.bound_mass(x, v, m, seed, softening=eps[:300], method="tree")
+    b_dir, m_dir, it_dir = fragments.bound_mass(x, v, m, seed, softening=eps[:300], method="direct")
+    assert it_dir > 2 and 0 < b_dir.sum() < 300
+    np.testing.assert_array_equal(b_tree, b_dir)
+    with pytest.raises(ValueError, match="method = 'fast'"):
+        fragments.bound_mass(x, v, m, seed, method="fast")
 
 
 def test_an_expanding_cloud_is_not_linked_through_its_grown_smoothing_lengths():

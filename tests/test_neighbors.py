@@ -1,5 +1,7 @@
 """Cell-list neighbour search against an O(N^2) brute force, and the overflow path."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -239,3 +241,27 @@ def test_map_in_blocks_traces_its_body_once_and_matches_vmap():
         assert rows <= block and blocks * rows - n < blocks
     with pytest.raises(ValueError, match="block_size"):
         block_layout(10, 0)
+
+
+def test_a_covering_spec_holds_every_member():
+    """Members of a batch share one spec: the largest capacities, the finest open-axis grid and the
+    coarsest periodic one (a periodic cell must hold the largest member's cutoff); each member's
+    build under it is the list it gets alone, without overflow."""
+    rng = np.random.default_rng(3)
+    for space in (Space(), periodic_box((0, 0, 0), (1.0, 1.0, 1.0))):
+        x = rng.uniform(0, 1, (400, 3))
+        members = [(x, np.full(400, 0.02)), (x * (0.5 if not space.periodic[0] else 1.0), np.full(400, 0.04))]
+        specs = [neighbors.allocate(space, xm, hm, skin_fraction=0.2)[0] for xm, hm in members]
+        spec = neighbors.covering(space, specs)
+        pick = min if space.periodic[0] else max
+        assert spec.grid == tuple(pick(s.grid[a] for s in specs) for a in range(3))
+        assert spec.max_neighbors == max(s.max_neighbors for s in specs)
+        for (xm, hm), own in zip(members, specs):
+            alone = neighbors.build(own, space, jnp.asarray(xm), jnp.asarray(hm), jnp.ones(400, bool))
+            shared = neighbors.build(spec, space, jnp.asarray(xm), jnp.asarray(hm), jnp.ones(400, bool))
+            assert not bool(shared.overflow)
+            pairs = [set(np.asarray(nl.idx)[i][np.asarray(nl.mask())[i]].tolist()) for nl in (alone, shared)
+                     for i in range(400)]
+            assert pairs[:400] == pairs[400:]
+    with pytest.raises(ValueError, match="differ in skin"):
+        neighbors.covering(Space(), [specs[0], dataclasses.replace(specs[0], skin_fraction=0.1)])

@@ -135,6 +135,15 @@ def test_a_non_finite_measure_stops_the_search_naming_the_trial(tmp_path, monkey
         qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), particles=100)
 
 
+def test_a_measure_that_fails_stops_the_search_naming_the_trial(tmp_path, monkeypatch):
+    def m_lr(q, R):
+        raise IndexError("no snapshot (test)")
+
+    _fake_trials(monkeypatch, m_lr)
+    with pytest.raises(ValueError, match=r"member 000 .*could not be measured \(IndexError: no snapshot"):
+        qstar.find_qstar("basalt", 10.0, 5000.0, str(tmp_path), particles=100)
+
+
 def test_a_bracket_that_misses_is_an_error_naming_it(tmp_path, monkeypatch):
     _fake_trials(monkeypatch, lambda q, R: 0.9)
     with pytest.raises(config.ConfigError, match=r"--bracket = 0.3,3 does not bracket M_LR/M_tot = 0.5"):

@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import numbers
 import os
 import shutil
 from dataclasses import dataclass
@@ -174,27 +175,39 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
             res = sweep_mod.resume(rdir, progress=False)
         else:
             if cleared and jax.process_index() == 0:
-                shutil.rmtree(rdir)
+                shutil.rmtree(rdir, ignore_errors=True)  # a failure shows below, on every process
             sweep_mod.barrier("jaxsph qstar: round cleared")
+            if cleared and os.path.exists(rdir):
+                raise sweep_mod.SweepError(f"--resume: could not clear the half-written round {rdir}; remove it")
             res = sweep_mod.start(text, rdir, members, phase="sph", progress=False)
         if len(res["rows"]) != len(members):  # a trial failed on another process: stop on every one
             raise sweep_mod.SweepError(f"{rdir}: {len(members) - len(res['rows'])} trial(s) did not finish (their "
                                        f"errors are in ensemble.*.log); continue with jaxsph qstar --resume")
         # process 0 measures each finished trial once and writes it beside the trial; every process reads
         # the same numbers back, so all take the same decisions, and a resume reads instead of measuring
-        for m, q in zip(members, qs):
-            path = os.path.join(sweep_mod.member_dir(rdir, m), TRIAL_FILE)
-            if jax.process_index() == 0 and not os.path.exists(path):
-                io.write_json(path, {"q_over_ba99": q, "M_LR_over_M_tot": measure(os.path.dirname(path), kind),
-                                     "regime": kind})
+        failed = None
+        if jax.process_index() == 0:
+            try:
+                for m, q in zip(members, qs):
+                    path = os.path.join(sweep_mod.member_dir(rdir, m), TRIAL_FILE)
+                    if not os.path.exists(path):
+                        io.write_json(path, {"q_over_ba99": q, "regime": kind,
+                                             "M_LR_over_M_tot": measure(os.path.dirname(path), kind)})
+            except Exception as exc:  # every process must still reach the barrier, then fail alike
+                failed = f"{type(exc).__name__}: {exc}"
         sweep_mod.barrier("jaxsph qstar: measured")
         out = []
         for m, q in zip(members, qs):
             mdir = sweep_mod.member_dir(rdir, m)
-            with open(os.path.join(mdir, TRIAL_FILE), encoding="utf-8") as f:
+            path = os.path.join(mdir, TRIAL_FILE)
+            if not os.path.exists(path):
+                raise sweep_mod.SweepError(f"{m.describe()} in {mdir}: its M_LR/M_tot could not be measured "
+                                           f"({failed or 'on process 0; see its log'})")
+            with open(path, encoding="utf-8") as f:
                 value = float(json.load(f)["M_LR_over_M_tot"])
             if not math.isfinite(value):
-                raise sweep_mod.SweepError(f"{m.describe()} in {mdir}: M_LR/M_tot = {value} (not finite)")
+                raise sweep_mod.SweepError(f"{m.describe()} in {mdir}: M_LR/M_tot = {value} (not finite); delete "
+                                           f"{TRIAL_FILE} and member.json there to run the trial again")
             trials.append(Trial(radius, speed, q, q * qs_ba99, value, kind, mdir))
             log.info("R = %g m, v = %g m/s: Q/Q*_D,BA99 = %.4g -> M_LR/M_tot = %.4f (%s regime)", radius, speed, q,
                      value, kind)
@@ -327,7 +340,7 @@ def _check_trials(material: str, radii, speeds, kw: dict) -> None:
         raise _config.ConfigError(f"--angle = {angle!r}: must lie in [0, 90) degrees from the surface normal")
     for flag, key in (("--particles", "particles"), ("--projectile-particles", "projectile_particles")):
         n = kw.get(key, 1)
-        if not (isinstance(n, int) and n >= 1):
+        if not (isinstance(n, numbers.Integral) and n >= 1):
             raise _config.ConfigError(f"{flag} = {n!r}: give a whole number of particles >= 1")
     for v in speeds:
         for r in radii:

@@ -242,17 +242,21 @@ class TreeGravity(eqx.Module):
         return build(x, m, self.softening * h, active, self.bucket)
 
     def field(self, x: Float[Array, "n 3"], m: Float[Array, " n"], h: Float[Array, " n"],
-              active: Bool[Array, " n"]) -> tuple[Float[Array, "n 3"], Float[Array, " n"]]:
-        """(acceleration [m s^-2], potential [J/kg]) at the active particles."""
-        return self.field_from(self.tree(x, m, h, active), x.shape[0])
+              active: Bool[Array, " n"], receivers: Bool[Array, " n"] | None = None
+              ) -> tuple[Float[Array, "n 3"], Float[Array, " n"]]:
+        """(acceleration [m s^-2], potential [J/kg]) of the active particles' masses, at the active
+        particles, or at the ``receivers`` mask (e.g. every particle: a clump's potential outside it)."""
+        return self.field_from(self.tree(x, m, h, active), x.shape[0], receivers)
 
-    def field_from(self, tree: Tree, n: int):
+    def field_from(self, tree: Tree, n: int, receivers=None):
         theta = self.theta
         dtype = tree.x.dtype
+        # slot -> whether it receives (the padding slots, order = n, never do)
+        receiving = None if receivers is None else jnp.concatenate([receivers, jnp.zeros(1, bool)])[tree.order]
 
         def receiver(slot):
             y, ei = tree.x[slot], tree.eps[slot]
-            alive = tree.m[slot] > 0
+            alive = tree.m[slot] > 0 if receiving is None else receiving[slot]
 
             def visit_node(c, node):
                 acc, pot = c

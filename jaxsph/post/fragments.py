@@ -204,22 +204,48 @@ def _weighted_median(v, w) -> np.ndarray:
     return out
 
 
+DIRECT_PAIRS = 1e10  # pair terms of one clump potential above which bound_mass's "auto" takes the tree
+
+
+def _tree_potential(x, m, eps, member, G: float) -> np.ndarray:
+    """The members' potential [J/kg] at every particle by the Barnes-Hut tree (:mod:`jaxsph.gravity.tree`,
+    theta = 0.5 with quadrupoles, the same softened pairs as :func:`_potential_from`)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from jaxsph.gravity.tree import TreeGravity
+
+    g = TreeGravity(G=G, softening=1.0, theta=0.5)
+    everyone = jnp.ones(len(m), bool)
+    phi = eqx.filter_jit(g.field)(jnp.asarray(x), jnp.asarray(m), jnp.asarray(eps), jnp.asarray(member),
+                                  receivers=everyone)[1]
+    return np.asarray(phi, np.float64)
+
+
 def bound_mass(x, v, m, seed_members, G: float = G_SI, max_iter: int = 100, softening=None,
-               chunk: int = 2_000_000):
+               chunk: int = 2_000_000, method: str = "auto"):
     """Benz & Asphaug (1999) iterative bound mass around ``seed_members`` (bool mask).
 
     A particle is bound when 1/2 |v_i - V|^2 + phi_i < 0, V the members' centre-of-mass
     velocity [m/s] (at the first iteration the seed's weighted median velocity) and phi_i the members' potential at it [J/kg] (:func:`clump_potential`;
     a particle does not bind itself), softened over ``softening`` [m] per particle (pass the
-    smoothing length; None = point masses).  The potential is a direct sum, updated by the
-    members that join or leave at each iteration, so one iteration after the first costs
-    O(N x changes).  Returns (mask of bound particles, bound mass [kg], iterations)."""
+    smoothing length; None = point masses).  ``method`` "direct": the potential is a direct sum,
+    updated by the members that join or leave at each iteration, so one iteration after the first
+    costs O(N x changes); "tree": recomputed at each iteration by the Barnes-Hut tree, O(N log N)
+    (potential errors ~1e-3 relative, so a particle within that of the binding edge may be judged
+    otherwise); "auto": the tree once N x members exceeds :data:`DIRECT_PAIRS` (an hour or more of
+    direct sum at 1e6 particles), else direct.  Returns (mask of bound particles, bound mass [kg],
+    iterations)."""
     x, v, m = (np.asarray(a, np.float64) for a in (x, v, m))
     member = np.asarray(seed_members, bool).copy()
     if not member.any():
         raise ValueError("bound_mass: the seed clump is empty")
     eps = np.zeros(len(m)) if softening is None else np.broadcast_to(np.asarray(softening, np.float64), m.shape)
-    phi = _potential_from(x, m, eps, np.flatnonzero(member), G, chunk)
+    if method not in ("auto", "direct", "tree"):
+        raise ValueError(f"bound_mass: method = {method!r}: choose 'auto', 'direct' or 'tree'")
+    tree = method == "tree" or (method == "auto" and float(member.sum()) * len(m) > DIRECT_PAIRS)
+    phi = (_tree_potential(x, m, eps, member, G) if tree
+           else _potential_from(x, m, eps, np.flatnonzero(member), G, chunk))
     for it in range(1, max_iter + 1):
         M = m[member].sum()
         # the first frame is the seed's mass-weighted median velocity: a seed that holds a few
@@ -231,9 +257,11 @@ def bound_mass(x, v, m, seed_members, G: float = G_SI, max_iter: int = 100, soft
             return new, 0.0, it
         if np.array_equal(new, member):
             return member, float(m[member].sum()), it
-        # update the clump's potential by the particles that joined and left
-        phi += (_potential_from(x, m, eps, np.flatnonzero(new & ~member), G, chunk)
-                - _potential_from(x, m, eps, np.flatnonzero(member & ~new), G, chunk))
+        if tree:
+            phi = _tree_potential(x, m, eps, new, G)
+        else:  # update the clump's potential by the particles that joined and left
+            phi += (_potential_from(x, m, eps, np.flatnonzero(new & ~member), G, chunk)
+                    - _potential_from(x, m, eps, np.flatnonzero(member & ~new), G, chunk))
         member = new
     return member, float(m[member].sum()), max_iter
 

@@ -205,8 +205,9 @@ class Lockstep(Policy):
     """:class:`Adaptive` stepping of a batch of members in one loop, for accelerators.
 
     ``state``, ``nlist``, ``carry``, ``t``, ``t_end`` and ``step0`` carry a leading member axis (the
-    members share ``model``, ``stepper`` and ``spec``: equal shapes and capacities); each member
-    takes exactly the steps :class:`Adaptive` would take for it alone.  What vmapping
+    members share ``model``, ``stepper`` and ``spec``: equal shapes and capacities; ``t``, ``t_end`` and
+    ``step0`` may also be scalars); each member takes the decisions :class:`Adaptive` would take
+    for it alone (to round-off: the batched program may fuse differently).  What vmapping
     ``Adaptive.advance`` would get wrong is the list rebuild: its ``cond`` on a batched predicate
     becomes a ``select``, so every member would rebuild at every step.  Here the decision is made
     once per step for the batch -- when any live member's list is stale, every member's list is
@@ -226,9 +227,10 @@ class Lockstep(Policy):
 
     @eqx.filter_jit
     def advance(self, model, stepper, spec, state, nlist, carry, t, t_end, step0):
-        t = jnp.asarray(t, state.x.dtype)
-        t_end = jnp.broadcast_to(jnp.asarray(t_end, t.dtype), t.shape)
-        step0 = jnp.broadcast_to(jnp.asarray(step0, jnp.int32), t.shape)
+        members = (state.x.shape[0],)
+        t = jnp.broadcast_to(jnp.asarray(t, state.x.dtype), members)
+        t_end = jnp.broadcast_to(jnp.asarray(t_end, t.dtype), members)
+        step0 = jnp.broadcast_to(jnp.asarray(step0, jnp.int32), members)
 
         def live(c):
             st = c[3]

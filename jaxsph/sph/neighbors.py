@@ -480,11 +480,13 @@ def allocate(space: Space, x, h, active=None, *, skin_fraction: float = 0.1, hea
     return spec, nl
 
 
-def covering(specs) -> CellListSpec:
-    """One spec at least as large as each of ``specs`` in every capacity and grid axis, so that the
-    members of a batch (``engine.Lockstep``) share one compiled program.  A larger open-axis grid or
-    capacity is still exact (cells stay at least one cutoff wide; only the work grows); a periodic
-    grid too fine for a member is flagged as overflow by its build, as always."""
+def covering(space: Space, specs) -> CellListSpec:
+    """One spec for the members of a batch (``engine.Lockstep``), so that they share one compiled
+    program: the largest capacities, the finest grid on open axes (cells stay at least one cutoff
+    wide there, so it is exact) and the coarsest on periodic ones (a periodic cell is L / grid and
+    must hold the largest member's cutoff).  The candidate-range capacity was measured on each
+    member's own grid; on another grid a range can be longer, and a build that overflows says so
+    (``NeighborList.overflow``: the caller re-allocates), never silently."""
     specs = list(specs)
     if not specs:
         raise ValueError("covering: no specs")
@@ -493,7 +495,8 @@ def covering(specs) -> CellListSpec:
         if (s.skin_fraction, s.batch_size, s.cells_per_cutoff) != (first.skin_fraction, first.batch_size,
                                                                      first.cells_per_cutoff):
             raise ValueError(f"covering: specs differ in skin, batch size or cells per cutoff: {first} and {s}")
-    return dataclasses.replace(first, grid=tuple(max(g) for g in zip(*(s.grid for s in specs))),
+    grid = tuple((min if space.periodic[a] else max)(s.grid[a] for s in specs) for a in range(3))
+    return dataclasses.replace(first, grid=grid,
                                range_capacity=max(s.range_capacity for s in specs),
                                max_neighbors=max(s.max_neighbors for s in specs),
                                isolated_capacity=max(s.isolated_capacity for s in specs),
