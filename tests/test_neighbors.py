@@ -243,6 +243,8 @@ def test_map_in_blocks_traces_its_body_once_and_matches_vmap():
         block_layout(10, 0)
 
 
+# slow: eight builds of four capacity sets compile (30 s on 2 cores); only Lockstep's slow tests use covering
+@pytest.mark.slow
 def test_a_covering_spec_holds_every_member():
     """Members of a batch share one spec: the largest capacities, the finest open-axis grid and the
     coarsest periodic one (a periodic cell must hold the largest member's cutoff); each member's
