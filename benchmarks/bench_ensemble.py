@@ -2,7 +2,7 @@
 (issue 18): wall time, SPH particle-steps per second and peak memory of each.
 
     python benchmarks/bench_ensemble.py --particles 1000 --members 8 [--nbody-end-time T] [--out DIR]
-        [--skip-sequential]
+        [--skip-sequential] [--batch N]
 
 The members are the seed-1km preset at ``--members`` angles spread over [0, 75] deg, one flaw seed.
 Ensemble: ``jaxsph ensemble --preset seed-1km --particles N --angles ...`` in one process.  Sequential:
@@ -60,6 +60,8 @@ def main(argv=None) -> int:
                     help="[reaccumulation] end_time [s] (default: the preset's, 1 day)")
     ap.add_argument("--out", help="directory for both modes' outputs (default: a temporary one)")
     ap.add_argument("--skip-sequential", action="store_true", dest="skip_sequential")
+    ap.add_argument("--batch", help="the ensemble's --batch (members whose fragmentation phases step together; "
+                                    "default auto: one after the other on a CPU)")
     args = ap.parse_args(argv)
     out = args.out or tempfile.mkdtemp(prefix="bench-ensemble-")
     os.makedirs(out, exist_ok=True)
@@ -69,6 +71,8 @@ def main(argv=None) -> int:
     ens = os.path.join(out, "ensemble")
     cmd = CLI + ["ensemble", "--preset", "seed-1km", "--particles", str(args.particles), "--angles",
                  ",".join(f"{a:g}" for a in angles), "--out", ens, "--quiet"] + extra
+    if args.batch:
+        cmd += ["--batch", args.batch]
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
           f"seed-1km at {args.particles} target particles, {k} members, angles {angles}", flush=True)
     wall_e, rss_e, code = _run(cmd, tempfile.mkdtemp(prefix="cache-ens-", dir=out))
@@ -81,7 +85,7 @@ def main(argv=None) -> int:
     for m in members:
         with open(os.path.join(ens, "members", m, "outcome.json")) as f:
             sph_wall += json.load(f)["sph_wall_s"]
-    rows = [{"mode": "ensemble (one process)", "members": k, "wall_s": wall_e, "peak_rss_MiB": rss_e,
+    rows = [{"mode": f"ensemble (one process, --batch {args.batch or 'auto'})", "members": k, "wall_s": wall_e, "peak_rss_MiB": rss_e,
              "sph_particle_steps_per_s": steps / sph_wall}]
     print(f"ensemble: {wall_e:.1f} s wall, peak RSS {rss_e:.0f} MiB, SPH phase {sph_wall:.1f} s "
           f"({steps / sph_wall:.3g} particle-steps/s)", flush=True)

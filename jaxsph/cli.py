@@ -229,7 +229,7 @@ def _ensemble(args) -> int:
         if given:
             raise config.ConfigError(f"--resume DIR takes no {', '.join(given)}: the sweep's own config.toml and "
                                      f"sweep.json define it")
-        res = sweep.resume(args.resume, progress=not args.quiet)
+        res = sweep.resume(args.resume, progress=not args.quiet, batch=_batch(args.batch))
         out = args.resume
     else:
         if not args.out:
@@ -246,11 +246,24 @@ def _ensemble(args) -> int:
         diameters = _floats(args.sfd_diameters, "--sfd-diameters") if args.sfd_diameters else None
         res = sweep.sweep(text, args.out, angles=angles, speeds=speeds,
                           seeds=1 if args.seeds is None else args.seeds, phase=phase, diameters=diameters,
-                          nbody_end_time=args.nbody_end_time, progress=not args.quiet)
+                          nbody_end_time=args.nbody_end_time, progress=not args.quiet, batch=_batch(args.batch))
         out = args.out
     print(json.dumps({"out": out, "members": len(res["rows"]), "wall_s": res["wall_s"],
                       "files": "ensemble.csv, ensemble.json, ensemble.png, sfds.png, members/NNN/"}, indent=2))
     return 0
+
+
+def _batch(value: str | None):
+    """--batch: None or "auto", else the members per lockstep batch."""
+    from jaxsph.impact import config
+
+    if value is None or value == "auto":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise config.ConfigError(f"--batch = {value!r}: give the members per lockstep batch, an integer >= 1, "
+                                 f"or auto") from None
 
 
 def _join_processes(args) -> None:
@@ -284,8 +297,9 @@ def _ensemble_experiment(args, cfg, angles, speeds) -> int:
 
     if args.end_time is None:
         raise config.ConfigError("--phase experiment: give --end-time T (the fixed simulated time of every member)")
-    if args.seeds not in (None, 1) or args.nbody_end_time is not None or args.sfd_diameters:
-        raise config.ConfigError("--seeds, --nbody-end-time and --sfd-diameters apply to --phase all or sph")
+    if args.seeds not in (None, 1) or args.nbody_end_time is not None or args.sfd_diameters or args.batch:
+        raise config.ConfigError("--seeds, --nbody-end-time, --sfd-diameters and --batch apply to --phase all or sph "
+                                 "(the experiment is one vmapped batch already)")
     res = ensemble.sweep(cfg, args.out, angles=angles, speeds=speeds, end_time=args.end_time,
                          devices=args.devices, progress=not args.quiet)
     print(json.dumps({"out": args.out, "members": len(res["rows"]), "devices": res["devices"],
@@ -448,7 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
         "ensemble", help="a sweep of whole impacts over angle x speed x flaw seed (fragmentation, handoff, N-body), "
                          "resumable member by member; or the differentiable experiment's vmapped batch",
         description="Every member (angle x speed x flaw seed) runs the chain of `jaxsph impact` (--phase all) or "
-                    "its fragmentation phase (--phase sph) in DIR/members/NNN/, one after the other; "
+                    "its fragmentation phase (--phase sph) in DIR/members/NNN/, one after the other or, with --batch "
+                    "(the default on a GPU), their fragmentation phases in lockstep batches; "
                     "DIR/ensemble.csv, ensemble.json, ensemble.png, sfds.png summarise them "
                     "(jaxsph.impact.sweep). --phase experiment runs instead the fixed-step differentiable "
                     "experiment of `calibrate` as one vmapped batch to --end-time, sharded over devices "
@@ -471,6 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "target's diameter)")
     en.add_argument("--end-time", type=float, help="--phase experiment: simulated time of every member [s]")
     en.add_argument("--devices", type=int, help="--phase experiment: shard over this many devices (default: all)")
+    en.add_argument("--batch", help="--phase all or sph: members whose fragmentation phases step together in one "
+                                    "lockstep batch (engine.Lockstep, sharded over the process's devices); "
+                                    "auto (default): 1, one after the other, on a CPU, where a batch is slower, "
+                                    "and every member of the process on a GPU; may differ on --resume")
     en.add_argument("--out", help="output directory (new or empty)")
     en.add_argument("--resume", metavar="DIR", help="continue the sweep in DIR: only unfinished members run")
     _distributed_flags(en, "members are split over the processes")

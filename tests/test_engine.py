@@ -183,7 +183,8 @@ def _impact_members(angles, seeds, particles=200):
     return states, models[0], impact_model.stepper_of(cfg)
 
 
-# slow: ~30 s of compilation (both policies, three members), and nothing in production uses Lockstep yet
+# slow: ~30 s of compilation (both policies, three members); the default set runs Lockstep through
+# runner.run_lockstep (tests/test_sweep.py)
 @pytest.mark.slow
 def test_lockstep_members_take_the_steps_they_take_alone():
     """A batch of members stepped together (``Lockstep``: one list-rebuild decision for the batch,

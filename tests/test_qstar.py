@@ -66,7 +66,8 @@ def _fake_trials(monkeypatch, m_lr, *, radii=None):
         seen.append((os.path.dirname(os.path.dirname(run_dir)), q))
         return m_lr(q, t["radius"])
 
-    monkeypatch.setattr(sweep, "_run_member", run_member)
+    monkeypatch.setattr(sweep, "_run_members", lambda text, members, out_dir, phase, diameters, progress: [
+        run_member(text, m, out_dir, phase, diameters, progress) for m in members])
     monkeypatch.setattr(sweep, "_plots", lambda *a: None)  # the rounds' figures: not what is tested here
     monkeypatch.setattr(qstar, "measure", measure)
     return seen

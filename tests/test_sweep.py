@@ -275,6 +275,96 @@ def test_a_failing_member_is_named_and_the_others_finish(sph_sweep, tmp_path, mo
     assert _rows(bad / "ensemble.csv") == _rows(out / "ensemble.csv")
 
 
+def _close_rows(a, b):
+    """ensemble.csv rows equal to round-off (a lockstep batch sums the pairs in another order): the
+    integer and exact cells equal, the float cells within 1e-9 relative."""
+    ra, rb = _rows(a), _rows(b)
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        assert x.keys() == y.keys()
+        for k in x:
+            fx, fy = float(x[k]), float(y[k])
+            assert (np.isnan(fx) and np.isnan(fy)) or fx == pytest.approx(fy, rel=1e-9, abs=1e-12), (k, x[k], y[k])
+
+
+def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itself(tmp_path):
+    """runner.run_lockstep: a run to 0.005 s and one to 0.01 s step together, then the second alone (the
+    batch re-stacked); each leaves the directory and the steps of its own run, its states equal to
+    round-off (1e-12 relative: the same steps, the pair sums in another order); a job whose directory
+    already holds a run gets its RunError and the others run."""
+    from jaxsph.impact import config, runner
+
+    short = TINY.replace("end_time = 0.01", "end_time = 0.005")
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "config.toml").write_text(TINY)
+    jobs = [runner.Job(config.loads(t), t, str(tmp_path / d), label=f"run {d}")
+            for t, d in ((short, "a"), (TINY, "b"), (TINY, "busy"))]
+    res = runner.run_lockstep(jobs, progress=False)
+    assert isinstance(res[2], runner.RunError) and "already holds a run" in str(res[2])
+    alone = runner.run(config.loads(TINY), TINY, str(tmp_path / "alone"), progress=False)
+    assert (res[0]["t"], res[1]["t"]) == (0.005, 0.01) and res[1]["steps"] == alone["steps"]
+    assert [len(r["snapshots"]) for r in res[:2]] == [2, 3]
+    for f in ("x", "v", "rho", "u", "h", "S", "damage"):
+        a, b = np.asarray(getattr(alone["state"], f)), np.asarray(getattr(res[1]["state"], f))
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(a)) + 1e-300, f
+    log = (tmp_path / "b" / "run.log").read_text()
+    assert "run b: output t = 0.01 s, step" in log and "run b: done: t = 0.01 s" in log
+    assert [r["step"] for r in res[1]["history"]] == [r["step"] for r in alone["history"]]
+
+
+# slow: 40 s on 2 cores (two batch sizes compile, and the resume); the runner-level test above is the
+# default set's
+@pytest.mark.slow
+def test_a_lockstep_batch_sweep_equals_the_sequential_one_and_resumes(sph_sweep, tmp_path, capsys):
+    """--batch 4: the four members' fragmentation phases step together (engine.Lockstep through
+    runner.run_lockstep); the table equals the sequential sweep's to round-off.  Killed inside member
+    001 with 003 never started, and resumed with --batch 2: 001 (from its snapshot) and 003 (fresh) run
+    as one batch from different times, and the table is again the sequential one."""
+    cfgp, out = sph_sweep
+    lock = tmp_path / "lock"
+    assert _cli("ensemble", cfgp, "--out", lock, "--phase", "sph", "--angles", "15,60", "--seeds", "2",
+                "--sfd-diameters", "150,200", "--quiet", "--batch", "4") == 0
+    capsys.readouterr()
+    _close_rows(lock / "ensemble.csv", out / "ensemble.csv")
+    log = (lock / "ensemble.log").read_text()
+    assert "members 000, 001, 002, 003: fragmentation phases in one lockstep batch" in log
+    assert "member 002: output t = 0.01 s" in (lock / "members" / "002" / "run.log").read_text()
+    for k in range(4):  # the same steps as the member's own run
+        a = io.read_csv(str(out / "members" / f"{k:03d}" / "diagnostics.csv"))
+        b = io.read_csv(str(lock / "members" / f"{k:03d}" / "diagnostics.csv"))
+        assert [r["step"] for r in a] == [r["step"] for r in b]
+        assert [r["rebuilds"] for r in a] == [r["rebuilds"] for r in b]
+    _kill_member(str(lock / "members" / "001"), "summary.json")
+    shutil.rmtree(lock / "members" / "003")
+    assert _cli("ensemble", "--resume", lock, "--quiet", "--batch", "2") == 0
+    capsys.readouterr()
+    _close_rows(lock / "ensemble.csv", out / "ensemble.csv")
+    assert "members 001, 003: fragmentation phases in one lockstep batch" in (lock / "ensemble.log").read_text()
+    for bad in ("0", "two"):
+        assert _cli("ensemble", "--resume", lock, "--quiet", "--batch", bad) == 2
+        err = capsys.readouterr().err
+        assert "--batch = " in err and bad in err and "integer >= 1, or auto" in err
+    fresh = tmp_path / "fresh"
+    assert _cli("ensemble", cfgp, "--out", fresh, "--quiet", "--batch", "-1") == 2
+    assert "--batch = -1" in capsys.readouterr().err and not fresh.exists()
+
+
+# slow: a fresh process with four host devices compiles the batch and the analysis (~60 s on 2 cores)
+@pytest.mark.slow
+def test_a_lockstep_batch_sharded_over_four_devices_equals_the_sequential_sweep(sph_sweep, tmp_path):
+    cfgp, out = sph_sweep
+    shard = tmp_path / "shard"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    cmd = [sys.executable, "-c", "import sys; from jaxsph.cli import main; sys.exit(main())", "ensemble",
+           str(cfgp), "--out", str(shard), "--phase", "sph", "--angles", "15,60", "--seeds", "2",
+           "--sfd-diameters", "150,200", "--quiet", "--batch", "4"]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "member axis over 4 devices" in (shard / "ensemble.log").read_text()
+    _close_rows(shard / "ensemble.csv", out / "ensemble.csv")
+
+
 # slow: two processes compile the same programs side by side on the 2 cores; campaign: as above
 @pytest.mark.slow
 @pytest.mark.campaign

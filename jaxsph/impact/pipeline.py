@@ -215,17 +215,23 @@ def target_radius(p) -> float:
 
 
 def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots: bool = True,
-           resume: bool = False) -> dict:
+           resume: bool = False, fragmentation: dict | None = None) -> dict:
     """Fragmentation, handoff, reaccumulation and analysis of ``cfg`` into ``out_dir``.
 
     ``resume``: continue the fragmentation phase in ``out_dir`` from its last snapshot (``runner.run``'s
     resume; a finished phase returns at once) and run the handoff and the N-body phase again from its end:
-    the N-body phase has no snapshot resume, and rerunning it from the same handoff repeats it exactly."""
+    the N-body phase has no snapshot resume, and rerunning it from the same handoff repeats it exactly.
+    ``fragmentation``: the result of a fragmentation phase that already ran into ``out_dir``
+    (``runner.run``'s, or a member's of ``runner.run_lockstep``); it is not run again."""
     from jaxsph.post import analysis
 
     wall = time.perf_counter()
-    sph = runner.run(cfg, text, out_dir, progress=progress, resume=resume)
-    t_sph = time.perf_counter() - wall
+    if fragmentation is None:
+        sph = runner.run(cfg, text, out_dir, progress=progress, resume=resume)
+        t_sph = time.perf_counter() - wall
+    else:
+        sph, t_sph = fragmentation, float(fragmentation["wall_s"])
+    post = time.perf_counter()
     inputs = _model.post_inputs(cfg)
     frag_summary = analysis.analyze_run(out_dir, **inputs, plots=plots)
     rc = cfg.reaccumulation
@@ -243,7 +249,7 @@ def impact(cfg: Config, text: str, out_dir: str, *, progress: bool = True, plots
     res, ninfo = reaccumulate(cfg, text, s, t0, out_dir, name, target_radius=R, progress=progress)
     extra = {"handoff_time_s": t0, "handoff": hinfo, "sph_wall_s": t_sph, "nbody_wall_s": ninfo["wall_s"],
              "nbody_steps": ninfo["steps"], "nbody_energy_error": ninfo["energy_error_final"],
-             "total_wall_s": time.perf_counter() - wall,
+             "total_wall_s": t_sph + time.perf_counter() - post,
              "fragmentation_phase": {k: frag_summary.get(k) for k in (
                  "largest_remnant_fof_fraction", "bound_mass_fraction", "mass_fraction_above_v_esc")}}
     return outcome(ra.final_bodies(res), p.energetics, out_dir, t=t0 + res.t, plots=plots, impact=cfg.impact,

@@ -27,6 +27,9 @@ al.'s handoff once "ejecta flow fields [are] established with no further
 fragmentation/damage" made operational -- and at the latest at ``t_max``
 (default 3600 s x R/50 km, OpenSPH's SPH phase).
 
+Lockstep.  :func:`run_lockstep` runs the fragmentation phases of several such runs together (the
+accelerator path of ``jaxsph ensemble --batch``): each directory ends as :func:`run` would leave it.
+
 Settling.  With ``[run.stabilisation] crossings > 0`` a fresh run first settles
 the target alone, at rest in its own frame, under velocity damping
 (``hydrostatic.stabilise``; combine with ``hydrostatic = true`` on the body for
@@ -246,74 +249,253 @@ def run(cfg: Config | None, text: str, out_dir: str, *, resume: bool = False, pr
 
 def _segments(cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, resume, progress) -> dict:
     """The run from ``start`` to its end, one compiled segment per output time."""
-    # the fields as they are (dataclasses.astuple would deep-copy the state and the history)
-    state, body, t0, step0, index, spec, history, info = (getattr(start, f.name) for f in dataclasses.fields(start))
-    model = model_of(cfg, p.materials, info["h0_max"])
-    stepper = stepper_of(cfg)
-    prog = Progress(t0, p.t_end, enabled=progress, expected_end=expected_end(p))
-    wall0 = time.perf_counter()
-    rebuilds = int(history[-1]["rebuilds"]) if history else 0
-    step = step0
-    reallocs = 0
+    seg = _Segments(cfg, text, p, out_dir, name, diag_path, start, resume=resume)
+    prog = Progress(seg.t, p.t_end, enabled=progress, expected_end=expected_end(p))
     holder = {}
-
-    def keep(t, s, st, nl):
-        holder["nlist"] = nl
-
-    def write(state, t, step, dt, nlist):
-        nonlocal index
-        extra = dict(model.snapshot_fields(state, nlist))
-        extra["number_of_interactions"] = np.asarray(nlist.count, np.int32)
-        if body is not None:
-            extra["body"] = np.asarray(body, np.int32)
-        path = os.path.join(out_dir, f"{name}.{index:04d}.h5")
-        io.write_snapshot(path, state, t, step, config=text, extra=extra,
-                          attrs={"cell_list_spec": _spec_attr(spec), "dt": dt})
-        xdmf.write_run(out_dir, name)
-        index += 1
-        return path
-
     try:
-        if not resume:
-            spec, nl0 = neighbors.allocate(model.space, state.x, state.h, state.active,
-                                           skin_fraction=cfg.run.skin, batch_size=model.batch_size)
-            write(state, 0.0, 0, 0.0, nl0)
-            history.append(diagnostics(state, model, 0.0, 0, 0.0, 0.0, 0))
-            io.write_csv(diag_path, history, DIAGNOSTICS)
-        t = t0
-        stop_reason = "end_time"
-        remaining = [o for o in p.output_times if o > t0 * (1 + 1e-12) + 1e-300]
-        if resume and p.auto and settled(history, t0, p):
-            remaining, stop_reason = [], "already complete (damage had settled)"
-        for t_out in remaining:
-            prog.step_offset = step
-            state, sinfo = simulate(model, stepper, state, t_out, t0=t, on_output=keep, progress=prog, spec=spec,
-                                    steps_per_report=cfg.run.steps_per_report, skin=cfg.run.skin)
-            spec = sinfo["spec"]
-            step += sinfo["steps"]
-            rebuilds += sinfo["rebuilds"]
-            reallocs += sinfo["reallocations"]
-            t = t_out
-            dt = (t_out - history[-1]["time"]) / max(1, sinfo["steps"])
-            row = diagnostics(state, model, t, step, dt, time.perf_counter() - wall0, rebuilds)
-            history.append(row)
-            path = write(state, t, step, dt, holder["nlist"])
-            io.write_csv(diag_path, history, DIAGNOSTICS)
-            e0 = history[0]["E_tot"]
-            log.info(f"output t = {t:.4g} s, step {step} ({sinfo['reallocations']} re-allocations): "
-                     f"{os.path.basename(path)}; mean D = {row['mean_damage']:.4f}, fully damaged "
-                     f"{100 * row['damaged_fraction']:.1f} % of mass, E/E0 - 1 = {row['E_tot'] / e0 - 1:.2e}")
-            if p.auto and settled(history, t, p):
-                stop_reason = (f"damage and flow settled (damage change <= {cfg.run.settle.tolerance:g}, "
-                               f"kinetic energy <= {cfg.run.settle.flow_tolerance:g} over "
-                               f"{cfg.run.settle.window_crossings:g} crossing times)")
+        for t_out in seg.begin():
+            prog.step_offset = seg.step
+            state, sinfo = simulate(seg.model, seg.stepper, seg.state, t_out, t0=seg.t,
+                                    on_output=lambda t, s, st, nl: holder.update(nlist=nl), progress=prog,
+                                    spec=seg.spec, steps_per_report=cfg.run.steps_per_report, skin=cfg.run.skin)
+            if seg.record(state, holder["nlist"], t_out, sinfo):
                 break
-        else:
-            if p.auto:
-                stop_reason = "t_max reached before damage settled"
     finally:
         prog.close()
-    log.info(f"done: t = {t:.4g} s, {step} steps, {rebuilds} list rebuilds, {reallocs} re-allocations, "
-             f"{time.perf_counter() - wall0:.1f} s wall; stop: {stop_reason}")
-    return {"t": t, "steps": step, "stop": stop_reason, "out": out_dir, "state": state, "history": history,
-            "snapshots": io.snapshots(out_dir, name), "info": info}
+    return seg.finish()
+
+
+class _Segments:
+    """What a run writes over its output segments, apart from stepping them: snapshot 0, then after each
+    segment the diagnostics row, the snapshot and the log line, and the auto end's test.  The run of
+    one config (:func:`_segments`) and the lockstep batch of several (:func:`run_lockstep`) step the
+    segments their own way and keep one of these per run, so that a member of a batch leaves the
+    directory a run of its own leaves."""
+
+    def __init__(self, cfg, text, p: Plan, out_dir, name, diag_path, start: _Start, *, resume):
+        # the fields as they are (dataclasses.astuple would deep-copy the state and the history)
+        (self.state, self.body, self.t, self.step, self.index, self.spec, self.history,
+         self.info) = (getattr(start, f.name) for f in dataclasses.fields(start))
+        self.cfg, self.text, self.p, self.out_dir, self.name, self.diag_path = cfg, text, p, out_dir, name, diag_path
+        self.resume = resume
+        self.model = model_of(cfg, p.materials, self.info["h0_max"])
+        self.stepper = stepper_of(cfg)
+        self.wall0 = time.perf_counter()
+        self.rebuilds = int(self.history[-1]["rebuilds"]) if self.history else 0
+        self.reallocs = 0
+        self.stop_reason = "end_time"
+        self.label = ""  # prefixes the log lines of a run in a lockstep batch
+        self.remaining: list[float] = []  # output times still to run (run_lockstep's)
+        self.open_s = 0.0  # wall time of the start: scene, stabilisation, snapshot 0 (run_lockstep's)
+
+    def _say(self, msg: str) -> None:
+        log.info(f"{self.label}: {msg}" if self.label else msg)
+
+    def _write(self, state, t, step, dt, nlist):
+        extra = dict(self.model.snapshot_fields(state, nlist))
+        extra["number_of_interactions"] = np.asarray(nlist.count, np.int32)
+        if self.body is not None:
+            extra["body"] = np.asarray(self.body, np.int32)
+        path = os.path.join(self.out_dir, f"{self.name}.{self.index:04d}.h5")
+        io.write_snapshot(path, state, t, step, config=self.text, extra=extra,
+                          attrs={"cell_list_spec": _spec_attr(self.spec), "dt": dt})
+        xdmf.write_run(self.out_dir, self.name)
+        self.index += 1
+        return path
+
+    def begin(self, spec=None) -> list[float]:
+        """Snapshot 0 of a fresh run (its lists allocated, or built with ``spec`` where given); returns
+        the output times still to run."""
+        cfg, state = self.cfg, self.state
+        if not self.resume:
+            if spec is None:
+                self.spec, nl0 = neighbors.allocate(self.model.space, state.x, state.h, state.active,
+                                                    skin_fraction=cfg.run.skin, batch_size=self.model.batch_size)
+            else:
+                self.spec, nl0 = spec, neighbors.build(spec, self.model.space, state.x, state.h, state.active)
+            self._write(state, 0.0, 0, 0.0, nl0)
+            self.history.append(diagnostics(state, self.model, 0.0, 0, 0.0, 0.0, 0))
+            io.write_csv(self.diag_path, self.history, DIAGNOSTICS)
+        t0 = self.t
+        if self.resume and self.p.auto and settled(self.history, t0, self.p):
+            self.stop_reason = "already complete (damage had settled)"
+            return []
+        self.stop_reason = "t_max reached before damage settled" if self.p.auto else "end_time"
+        return [o for o in self.p.output_times if o > t0 * (1 + 1e-12) + 1e-300]
+
+    def record(self, state, nlist, t_out: float, sinfo: dict) -> bool:
+        """The segment to ``t_out`` is done (``sinfo``: simulate's info): write its outputs; True when the
+        run ends here (its auto end)."""
+        cfg, history = self.cfg, self.history
+        self.state, self.spec, self.t = state, sinfo["spec"], t_out
+        self.step += sinfo["steps"]
+        self.rebuilds += sinfo["rebuilds"]
+        self.reallocs += sinfo["reallocations"]
+        dt = (t_out - history[-1]["time"]) / max(1, sinfo["steps"])
+        row = diagnostics(state, self.model, t_out, self.step, dt, time.perf_counter() - self.wall0, self.rebuilds)
+        history.append(row)
+        path = self._write(state, t_out, self.step, dt, nlist)
+        io.write_csv(self.diag_path, history, DIAGNOSTICS)
+        e0 = history[0]["E_tot"]
+        self._say(f"output t = {t_out:.4g} s, step {self.step} ({sinfo['reallocations']} re-allocations): "
+                 f"{os.path.basename(path)}; mean D = {row['mean_damage']:.4f}, fully damaged "
+                 f"{100 * row['damaged_fraction']:.1f} % of mass, E/E0 - 1 = {row['E_tot'] / e0 - 1:.2e}")
+        if self.p.auto and settled(history, t_out, self.p):
+            s = cfg.run.settle
+            self.stop_reason = (f"damage and flow settled (damage change <= {s.tolerance:g}, kinetic energy <= "
+                                f"{s.flow_tolerance:g} over {s.window_crossings:g} crossing times)")
+            return True
+        return False
+
+    def finish(self) -> dict:
+        """The log's last line and :func:`run`'s result."""
+        self._say(f"done: t = {self.t:.4g} s, {self.step} steps, {self.rebuilds} list rebuilds, {self.reallocs} "
+                 f"re-allocations, {time.perf_counter() - self.wall0:.1f} s wall; stop: {self.stop_reason}")
+        return {"t": self.t, "steps": self.step, "stop": self.stop_reason, "out": self.out_dir, "state": self.state,
+                "history": self.history, "snapshots": io.snapshots(self.out_dir, self.name), "info": self.info,
+                "wall_s": time.perf_counter() - self.wall0}
+
+
+# -- several runs in lockstep --------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Job:
+    """One run of a lockstep batch: what :func:`run` takes."""
+
+    cfg: Config
+    text: str
+    out_dir: str
+    resume: bool = False
+    label: str = ""  # names the run in the batch's messages (e.g. "member 003")
+
+
+def _fingerprint(tree) -> tuple:
+    """A hashable summary of a pytree: its structure and every leaf's bytes and dtype."""
+    leaves, structure = jax.tree_util.tree_flatten(tree)
+    return structure, tuple(np.asarray(v).tobytes() + str(np.asarray(v).dtype).encode() for v in leaves)
+
+
+def lockstep_key(seg: "_Segments") -> tuple:
+    """What the runs of one lockstep batch must share: the model, the stepper, the particle arrays'
+    shapes and dtypes, and the [run] settings of the stepping (skin, steps per report)."""
+    shapes = jax.tree_util.tree_map(lambda a: (a.shape, str(a.dtype)), seg.state)
+    return (_fingerprint(seg.model), _fingerprint(seg.stepper), jax.tree_util.tree_structure(shapes),
+            tuple(jax.tree_util.tree_leaves(shapes)), seg.cfg.run.skin, seg.cfg.run.steps_per_report)
+
+
+def run_lockstep(jobs, *, progress: bool = True, batch: int | None = None, sharding=None) -> list:
+    """The fragmentation phases of several runs, stepped together (``jaxsph ensemble`` on an accelerator).
+
+    Each job's directory ends as :func:`run` leaves it (config.toml, run.json, snapshots, diagnostics.csv,
+    run.log; ``resume`` continues it), but the runs that share a model, a stepper and array shapes
+    (:func:`lockstep_key`; the members of a sweep over angle, speed and seed do) advance from output to
+    output as one batch (:func:`jaxsph.sph.simulate.simulate_lockstep`): at each round every running
+    member steps to its own next output time, in one compiled loop, and writes it.  ``batch`` caps the
+    members of one batch (None: all).  Members leave the batch at their own end (auto end, t_max, end
+    time); the batch is then re-stacked from the running members, padded to a power of two (times the
+    devices of ``sharding``), so a shrinking batch compiles for few sizes.  Returns, job by job, run's
+    result or the exception that stopped that job (the others go on).
+
+    The members' capacities are the covering of theirs; a member's snapshots record them, and its list is
+    rebuilt at each output (as in :func:`run`), so a member's steps are those of its own run with those
+    capacities.  Against :func:`run` with its own capacities the states differ by round-off (another
+    order of the pair sums), which the damage dynamics amplify over a long run (BENCHMARKS.md)."""
+    from jaxsph.sph.simulate import simulate_lockstep
+
+    results: list = [None] * len(jobs)
+    segs = {}
+    for i, job in enumerate(jobs):
+        try:
+            segs[i] = _open(job)
+        except Exception as exc:  # a job that cannot start does not stop the batch
+            results[i] = exc
+    groups: dict = {}
+    for i, seg in segs.items():
+        groups.setdefault(lockstep_key(seg), []).append(i)
+    for members in groups.values():
+        for a in range(0, len(members), batch or len(members)):
+            chunk = members[a:a + (batch or len(members))]
+            try:
+                _run_batch(jobs, segs, chunk, results, progress, sharding, simulate_lockstep)
+            except Exception as exc:  # the batch's capacities could not grow (or worse): its unfinished runs
+                for i in chunk:
+                    if results[i] is None:
+                        results[i] = exc
+    return results
+
+
+def _open(job: Job) -> "_Segments":
+    """A job's directory checked and started (snapshot 0 of a fresh run), as :func:`run` starts it."""
+    cfg, text = job.cfg, job.text
+    wall0 = time.perf_counter()
+    _check_out_dir(job.out_dir, job.resume)
+    if job.resume:
+        cfg, text = _stored_config(cfg, job.out_dir)
+    jax.config.update("jax_enable_x64", cfg.run.precision == "float64")
+    p = plan(cfg, text)
+    os.makedirs(job.out_dir, exist_ok=True)
+    diag_path = os.path.join(job.out_dir, "diagnostics.csv")
+    with log_to(os.path.join(job.out_dir, "run.log"), echo=False):
+        start = _resumed(job.out_dir, cfg.run.name, diag_path) if job.resume else _fresh(cfg, text, p, job.out_dir)
+        seg = _Segments(cfg, text, p, job.out_dir, cfg.run.name, diag_path, start, resume=job.resume)
+        seg.label = job.label
+        seg.remaining = seg.begin()
+        if seg.spec is None:  # a snapshot written before the capacities were recorded
+            seg.spec, _ = neighbors.allocate(seg.model.space, seg.state.x, seg.state.h, seg.state.active,
+                                             skin_fraction=cfg.run.skin, batch_size=seg.model.batch_size)
+    seg.open_s = time.perf_counter() - wall0
+    return seg
+
+
+def _pad(n: int, devices: int) -> int:
+    size = 1 << max(0, n - 1).bit_length()
+    return -(-size // devices) * devices
+
+
+def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockstep) -> None:
+    first = segs[members[0]]
+    cfg = first.cfg
+    spec = neighbors.covering(first.model.space, [segs[i].spec for i in members])
+    devices = 1 if sharding is None else len(sharding.device_set)
+    t0 = min(segs[i].t for i in members)
+    t_end = max(segs[i].p.t_end for i in members)
+    ends = [expected_end(segs[i].p) for i in members]
+    prog = Progress(t0, t_end, enabled=progress, expected_end=None if None in ends else max(ends))
+    names = ", ".join(jobs[i].label or jobs[i].out_dir for i in members)
+    where = f", member axis over {devices} devices" if devices > 1 else ""
+    log.info(f"lockstep batch of {len(members)} runs ({names}): {first.state.n} particles each{where}, spec {spec}")
+    running = [i for i in members if segs[i].remaining]
+    wall0 = time.perf_counter()
+    try:
+        while running:
+            res = simulate_lockstep(first.model, first.stepper, [segs[i].state for i in running],
+                                    [segs[i].t for i in running], [segs[i].remaining[0] for i in running],
+                                    spec=spec, skin=cfg.run.skin, steps_per_report=cfg.run.steps_per_report,
+                                    progress=prog, pad_to=_pad(len(running), devices), sharding=sharding,
+                                    step0=[segs[i].step for i in running])
+            spec = res.spec
+            still = []
+            for k, i in enumerate(running):
+                seg = segs[i]
+                with log_to(os.path.join(seg.out_dir, "run.log"), echo=False):
+                    if res.errors[k] is not None:
+                        seg._say(f"stopped: {res.errors[k]}")
+                        results[i] = res.errors[k]
+                        continue
+                    t_out = seg.remaining.pop(0)
+                    sinfo = {"steps": res.steps[k], "rebuilds": res.rebuilds[k], "spec": spec,
+                             "reallocations": res.reallocations}
+                    if not seg.record(res.states[k], res.lists[k], t_out, sinfo) and seg.remaining:
+                        still.append(i)
+            if len(still) < len(running):
+                log.info(f"lockstep batch: {len(running) - len(still)} run(s) ended, {len(still)} go on")
+            running = still
+    finally:
+        prog.close()
+    wall = time.perf_counter() - wall0 + sum(segs[i].open_s for i in members)
+    for i in members:
+        if results[i] is None:
+            with log_to(os.path.join(segs[i].out_dir, "run.log"), echo=False):
+                results[i] = segs[i].finish()
+            # a member's share of the batch (the members' walls add up to the batch's)
+            results[i].update(wall_s=wall / len(members), lockstep={"members": len(members), "wall_s": wall})

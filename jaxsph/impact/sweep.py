@@ -26,12 +26,20 @@ any list of members instead of the grid; a member may then also set the projecti
 (the same shapes, so the members share their compiled programs) or, with ``spacing`` or neither, its
 lattice spacing.
 
-Why sequential: on a CPU a vmapped batch of the adaptive engine would turn every member's list-rebuild
-``cond`` into a ``select`` (every member rebuilds every step) and wait for the longest member; run one
-after the other in one process, the members share the compiled programs (same shapes and capacities
-compile once) and each stops at its own auto end.  Several processes (``jax.distributed``, one per host
-or GPU) split the members by ``jax.process_index()`` (member k runs on process k mod P) and meet at a
-barrier before process 0 writes the tables; the directory must be on a file system every process sees.
+One after the other, or in lockstep batches (``batch``, ``--batch``).  On a CPU (the default there,
+``batch = "auto"``) the members run one after the other in one process: they share the compiled
+programs (same shapes and capacities compile once), each stops at its own auto end, and a vmapped
+batch gains nothing (BENCHMARKS.md, "Lockstep").  On an accelerator ``auto`` puts all of a process's
+members in one batch: their fragmentation phases step together through ``runner.run_lockstep``
+(``engine.Lockstep``: one list-rebuild decision per step for the batch, members of unequal length
+masked and, as they end, left out of the re-stacked batch), the member axis sharded over the
+process's devices; then each member's handoff, N-body phase and analysis run one after the other.
+A member of a batch leaves the directory it would leave alone, with the capacities covering the
+batch's; its states equal its own run's to round-off (tests/test_sweep.py), and a member's
+``wall_s`` is its share of the batch's wall time plus its own later phases.  Several processes
+(``jax.distributed``, one per host or GPU) split the members by ``jax.process_index()`` (member k
+runs on process k mod P) and meet at a barrier before process 0 writes the tables; the directory
+must be on a file system every process sees.
 
 Resume (``--resume DIR``): the sweep's config.toml and sweep.json are the definition; members with
 member.json are left untouched, a member with snapshots continues its own fragmentation phase
@@ -252,7 +260,7 @@ def sfd_diameters(cfg, text: str, diameters) -> list[float]:
 
 
 def sweep(text: str, out_dir: str, *, angles, speeds=None, seeds: int = 1, phase: str = "all",
-          diameters=None, nbody_end_time: float | None = None, progress: bool = True) -> dict:
+          diameters=None, nbody_end_time: float | None = None, progress: bool = True, batch=None) -> dict:
     """Start a sweep of the config ``text`` over every angle x speed x seed into the new directory
     ``out_dir``; see the module docstring.  ``seeds``: the number of flaw realisations (seeds run.seed,
     run.seed + 1, ...)."""
@@ -271,17 +279,18 @@ def sweep(text: str, out_dir: str, *, angles, speeds=None, seeds: int = 1, phase
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
     speeds = [cfg.impact.speed] if speeds is None else speeds
     members = grid(angles, speeds, [cfg.run.seed + k for k in range(seeds)])
-    return start(text, out_dir, members, phase=phase, diameters=diameters, progress=progress)
+    return start(text, out_dir, members, phase=phase, diameters=diameters, progress=progress, batch=batch)
 
 
 def start(text: str, out_dir: str, members: Sequence[Member], *, phase: str = "all", diameters=None,
-          progress: bool = True) -> dict:
+          progress: bool = True, batch=None) -> dict:
     """Run the given ``members`` (indices 0, 1, ... in order) of the config ``text`` as a sweep in the new
     directory ``out_dir``: what :func:`sweep` does for its grid, for any list (``jaxsph qstar``'s trials)."""
     if phase not in PHASES:
         raise SweepError(f"--phase = {phase!r}: choose one of {list(PHASES)}")
     members = list(members)
     _check_members(members)
+    batch_size(batch, len(members))  # a bad --batch is refused before anything is written
     cfg = _config.loads(text)
     if cfg.impact is None:
         raise SweepError("the config has no [impact] table: an ensemble sweeps an impact's angle and speed")
@@ -304,7 +313,7 @@ def start(text: str, out_dir: str, members: Sequence[Member], *, phase: str = "a
         io.write_text(os.path.join(out_dir, "config.toml"), text)
         io.write_json(os.path.join(out_dir, "sweep.json"), spec)
     barrier("jaxsph ensemble: directory")
-    return _run(text, spec, out_dir, progress)
+    return _run(text, spec, out_dir, progress, batch)
 
 
 def _unique(values) -> list:
@@ -329,7 +338,7 @@ def _check_members(members: list[Member]) -> None:
         raise SweepError("two members have the same angle, speed, seed and projectile radius")
 
 
-def resume(out_dir: str, *, progress: bool = True) -> dict:
+def resume(out_dir: str, *, progress: bool = True, batch=None) -> dict:
     """Continue the sweep in ``out_dir``: only the members without member.json run (module docstring)."""
     paths = [os.path.join(out_dir, f) for f in ("config.toml", "sweep.json")]
     missing = [p for p in paths if not os.path.exists(p)]
@@ -343,7 +352,8 @@ def resume(out_dir: str, *, progress: bool = True) -> dict:
     if spec.get("config_sha256") != digest(text):
         raise SweepError(f"--resume {out_dir!r}: config.toml was changed after the sweep started (its sha256 "
                          f"differs from sweep.json's config_sha256); a changed config is a new sweep")
-    return _run(text, spec, out_dir, progress)
+    batch_size(batch, 1)
+    return _run(text, spec, out_dir, progress, batch)
 
 
 def barrier(name: str) -> None:
@@ -354,7 +364,17 @@ def barrier(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-def _run(text: str, spec: dict, out_dir: str, progress: bool) -> dict:
+def batch_size(batch, members: int) -> int:
+    """Members per lockstep batch: ``batch`` members (an int >= 1), or for ``"auto"``/None one (one after the
+    other) on a CPU and every member on an accelerator (module docstring)."""
+    if batch is None or batch == AUTO:
+        return 1 if jax.default_backend() == "cpu" else max(1, members)
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise SweepError(f"--batch = {batch!r}: give the members per lockstep batch, an integer >= 1, or auto")
+    return min(batch, max(1, members))
+
+
+def _run(text: str, spec: dict, out_dir: str, progress: bool, batch=None) -> dict:
     members = [Member(**m) for m in spec["members"]]
     phase, diameters = spec["phase"], spec["sfd_diameters_m"]
     mine = [m for m in members if m.index % jax.process_count() == jax.process_index()]
@@ -367,19 +387,23 @@ def _run(text: str, spec: dict, out_dir: str, progress: bool) -> dict:
         say(f"jaxsph {__version__} ensemble: {len(members)} members (phase {phase}), "
             f"{len(mine) - len(todo)} finished, {len(todo)} to run"
             + (f" on process {jax.process_index()} of {jax.process_count()}" if jax.process_count() > 1 else ""))
-        for k, m in enumerate(todo):
-            say(f"[{k + 1}/{len(todo)}] {m.describe()}: starting")
-            try:
-                row = _run_member(text, m, out_dir, phase, diameters, progress)
-            except Exception as exc:  # a member's failure must not take the finished members with it
-                msg = f"{m.describe()} in {member_dir(out_dir, m)}: {type(exc).__name__}: {exc}"
-                say(f"[{k + 1}/{len(todo)}] FAILED: {msg}")
-                failed.append(msg)
-                continue
+        size = batch_size(batch, len(todo))
+        for a in range(0, len(todo), size):
+            chunk = todo[a:a + size]
+            if len(chunk) > 1:
+                say(f"members {', '.join(m.name for m in chunk)}: fragmentation phases in one lockstep batch")
+            outcomes = _run_members(text, chunk, out_dir, phase, diameters, progress)
+            for j, (m, row) in enumerate(zip(chunk, outcomes)):
+                k = a + j
+                if isinstance(row, Exception):  # a member's failure must not take the finished members with it
+                    msg = f"{m.describe()} in {member_dir(out_dir, m)}: {type(row).__name__}: {row}"
+                    say(f"[{k + 1}/{len(todo)}] FAILED: {msg}")
+                    failed.append(msg)
+                    continue
+                say(f"[{k + 1}/{len(todo)}] {m.describe()}: M_LR/M_tot = {row['M_LR_over_M_tot']:.4f}, "
+                    f"M_LF/M_tot = {row['M_LF_over_M_tot']:.4f}, {row['bodies']} bodies, {row['wall_s']:.1f} s; "
+                    f"process memory {_resident_mib():.0f} MiB (peak {_peak_mib():.0f} MiB)")
             _release_if_crowded(say)
-            say(f"[{k + 1}/{len(todo)}] {m.describe()}: M_LR/M_tot = {row['M_LR_over_M_tot']:.4f}, "
-                f"M_LF/M_tot = {row['M_LF_over_M_tot']:.4f}, {row['bodies']} bodies, {row['wall_s']:.1f} s; "
-                f"process memory {_resident_mib():.0f} MiB (peak {_peak_mib():.0f} MiB)")
         barrier("jaxsph ensemble: members")
         rows = [r for r in (_read_member(out_dir, m) for m in members) if r is not None]
         if jax.process_index() == 0 and rows:
@@ -446,25 +470,68 @@ def _read_member(out_dir: str, m: Member) -> dict | None:
         return json.load(f)
 
 
-def _run_member(text: str, m: Member, out_dir: str, phase: str, diameters, progress: bool) -> dict:
+def _prepared(text: str, m: Member, out_dir: str) -> tuple:
+    """(directory, config text, config, resume) of a member about to run; a member killed before its
+    first snapshot starts again."""
     mdir = member_dir(out_dir, m)
     mtext = member_text(text, m)
     cfg = _config.loads(mtext)
     again = os.path.isdir(mdir) and bool(io.snapshots(mdir))
     if os.path.isdir(mdir) and not again:  # killed before its first snapshot: nothing to continue
         shutil.rmtree(mdir)
-    wall = time.perf_counter()
-    if phase == "all":
-        pipeline.impact(cfg, mtext, mdir, progress=progress, resume=again)
-    else:
-        from jaxsph.post import analysis
+    return mdir, mtext, cfg, again
 
-        runner.run(cfg, mtext, mdir, progress=progress, resume=again)
-        analysis.analyze_run(mdir, **_model.post_inputs(cfg))
-    r_p = projectile_body(tomllib.loads(mtext)).get("radius", float("nan"))
-    row = member_row(m, mdir, phase, diameters, time.perf_counter() - wall, r_p)
-    io.write_json(_member_file(out_dir, m), row)
-    return row
+
+def _run_members(text: str, members: list[Member], out_dir: str, phase: str, diameters, progress: bool) -> list:
+    """Run the members (one: on its own; several: their fragmentation phases in one lockstep batch,
+    ``runner.run_lockstep``, then each one's handoff, N-body phase and analysis); returns each
+    member's row, or the exception that stopped it."""
+    from jaxsph.post import analysis
+
+    ready, rows = [], []
+    for m in members:
+        try:
+            ready.append(_prepared(text, m, out_dir))
+        except Exception as exc:
+            ready.append(exc)
+    fragmentation = [None] * len(members)
+    if len(members) > 1:
+        jobs = [(k, runner.Job(r[2], r[1], r[0], resume=r[3], label=f"member {m.name}"))
+                for k, (m, r) in enumerate(zip(members, ready)) if not isinstance(r, Exception)]
+        done = runner.run_lockstep([j for _, j in jobs], progress=progress, sharding=_member_sharding())
+        for (k, _), res in zip(jobs, done):
+            fragmentation[k] = res
+    for m, r, frag in zip(members, ready, fragmentation):
+        if isinstance(r, Exception) or isinstance(frag, Exception):
+            rows.append(r if isinstance(r, Exception) else frag)
+            continue
+        mdir, mtext, cfg, again = r
+        wall = time.perf_counter()
+        try:
+            if phase == "all":
+                pipeline.impact(cfg, mtext, mdir, progress=progress, resume=again, fragmentation=frag)
+            else:
+                if frag is None:
+                    runner.run(cfg, mtext, mdir, progress=progress, resume=again)
+                analysis.analyze_run(mdir, **_model.post_inputs(cfg))
+            r_p = projectile_body(tomllib.loads(mtext)).get("radius", float("nan"))
+            share = 0.0 if frag is None else frag["wall_s"]  # its share of the batch's fragmentation phases
+            row = member_row(m, mdir, phase, diameters, share + time.perf_counter() - wall, r_p)
+            io.write_json(_member_file(out_dir, m), row)
+        except Exception as exc:
+            row = exc
+        rows.append(row)
+    return rows
+
+
+def _member_sharding():
+    """The member axis of a lockstep batch over this process's devices (None with one device)."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
 
 
 # -- tables and figures ------------------------------------------------------------------------------
@@ -586,5 +653,5 @@ def _plots(out_dir: str, spec: dict, rows: list[dict]) -> None:
     save_figure(fig, os.path.join(out_dir, "sfds.png"))
 
 
-__all__ = ["Member", "grid", "member_text", "member_row", "projectile_body", "sfd_slope", "sweep", "start",
+__all__ = ["Member", "grid", "member_text", "member_row", "projectile_body", "sfd_slope", "sweep", "start", "batch_size",
            "resume", "member_dir", "barrier", "write_tables", "SweepError", "PHASES", "COLUMNS"]

@@ -30,8 +30,9 @@ bad step costs:
   says why, so the same driver can re-allocate and go on.
 
 :class:`Lockstep` is :class:`Adaptive` for a batch of members (a leading axis on the state) in one
-loop, with the list-rebuild decision made once for the batch, for accelerators; no driver uses it
-yet (``jaxsph ensemble`` runs its members one after another, which is faster on a CPU).
+loop, with the list-rebuild decision made once for the batch, for accelerators: the driver is
+:func:`jaxsph.sph.simulate.simulate_lockstep` (``jaxsph ensemble --batch``; on a CPU the members run
+one after another by default, which is faster there).
 
 Both report one :class:`Status`.  The codes are :data:`OK`, :data:`OVERFLOW`,
 :data:`NONFINITE`, :data:`DT_TOO_SMALL` and :data:`STALE` (a fixed-step list
@@ -219,7 +220,8 @@ class Lockstep(Policy):
 
     On a CPU the batch is slower than the members one after another (each member waits for the
     slowest, and XLA:CPU gains nothing from the wider arrays; BENCHMARKS.md), which is why
-    ``jaxsph ensemble`` runs its members sequentially there.
+    ``jaxsph ensemble`` batches its members (:func:`jaxsph.sph.simulate.simulate_lockstep`) by
+    default only on accelerators.
     """
 
     steps: int = eqx.field(static=True, default=200)

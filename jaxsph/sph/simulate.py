@@ -8,20 +8,28 @@ experiment steps it.  There is no Python loop per step: each call of
 overflows, the call stops at the last good state, the driver re-allocates
 larger capacities (:func:`jaxsph.capacity.grow_until_fits`) and goes on; a non-finite field
 or an unusable step raises :class:`SimulationError` with the last good state.
+
+:func:`simulate_lockstep` is the same driver for a batch of runs stepped together by
+:class:`~jaxsph.sph.engine.Lockstep` (one segment per call; the accelerator path of ``jaxsph
+ensemble``, through :func:`jaxsph.impact.runner.run_lockstep`): shared capacities that grow for the
+whole batch, and a member that fails reported while the others go on.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxsph.capacity import grow_until_fits
 from jaxsph.logs import Progress
 from jaxsph.sph import neighbors
-from jaxsph.sph.engine import DT_TOO_SMALL, NONFINITE, OVERFLOW, STALE, Adaptive, Policy
+from jaxsph.sph.engine import DT_TOO_SMALL, NONFINITE, OK, OVERFLOW, STALE, Adaptive, Lockstep, Policy
 from jaxsph.sph.integrate import Stepper
 from jaxsph.sph.model import Model
 from jaxsph.sph.neighbors import CellListSpec
@@ -130,4 +138,141 @@ def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float,
     return state, info
 
 
-__all__ = ["simulate", "SimulationError"]
+# -- a batch of runs in lockstep ----------------------------------------------------------------------
+
+@eqx.filter_jit
+def _first_carries(model: Model, stepper: Stepper, state: ParticleState, nlist):
+    return jax.vmap(lambda s, nl: stepper.init(model, s, nl))(state, nlist)
+
+
+@eqx.filter_jit
+def _build_all(spec: CellListSpec, space, state: ParticleState):
+    return jax.vmap(lambda s: neighbors.build(spec, space, s.x, s.h, s.active))(state)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
+def _member(tree, k: int):
+    return jax.tree_util.tree_map(lambda a: a[k], tree)
+
+
+def _covering_lists(model: Model, spec: CellListSpec, state: ParticleState, members, skin: float):
+    """(spec, lists) of the batched ``state``: ``spec`` where every member's list fits it, else the
+    covering of ``spec`` and the capacities allocated for the ``members`` (indices) that overflowed."""
+    nlist = _build_all(spec, model.space, state)
+    over = [k for k in members if bool(nlist.overflow[k])]
+    if not over:
+        return spec, nlist
+    grown = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin, batch_size=model.batch_size,
+                                minimum=spec)[0] for s in (_member(state, k) for k in over)]
+    spec = neighbors.covering(model.space, [spec, *grown])
+    return spec, _build_all(spec, model.space, state)
+
+
+@dataclasses.dataclass
+class LockstepResult:
+    """What :func:`simulate_lockstep` returns, member by member (the padding left out)."""
+
+    states: list  # final (last good) state of each member
+    lists: list  # its neighbour list at that state (built with ``spec``)
+    steps: list[int]  # accepted steps of each member in this call
+    rebuilds: list[int]
+    errors: list  # None, or the SimulationError that stopped the member (its state is the last good one)
+    reallocations: int  # re-allocations of the batch's shared capacities
+    spec: CellListSpec  # the shared capacities at the end
+    wall: float
+
+
+def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleState], t0: Sequence[float],
+                      t_end: Sequence[float], *, spec: CellListSpec, skin: float = 0.2, steps_per_report: int = 200,
+                      progress: Progress | None = None, max_reallocs: int = 20, dt_min: float = 0.0,
+                      pad_to: int | None = None, sharding=None, step0: Sequence[int] | None = None) -> LockstepResult:
+    """Run every member k of a batch from ``t0[k]`` to ``t_end[k]`` with :class:`~jaxsph.sph.engine.Lockstep`
+    (one compiled loop for the batch; the accelerator path of ``jaxsph ensemble``).
+
+    The members share ``model``, ``stepper`` and the capacities: ``spec`` covers every member's
+    (:func:`jaxsph.sph.neighbors.covering`) and grows, for the whole batch, when a member's list
+    overflows; the batch then goes on from each member's last good state, as :func:`simulate` does
+    for one run.  Each member starts from a fresh list and a fresh stepper carry, as a
+    :func:`simulate` call does, and takes the steps ``Adaptive`` would take for it alone with
+    those capacities.  A member that stops with a non-finite field or too small a step is
+    reported in ``errors`` and idles; the others go on.  ``pad_to`` >= len(states) pads the batch
+    with idle copies of member 0 (so that a shrinking batch compiles for few sizes);
+    ``sharding`` (a ``jax.sharding.Sharding`` of the member axis) places the batch on devices.
+    ``step0``: each member's steps before this call (progress and messages count from them).
+    """
+    B = len(states)
+    pad = B if pad_to is None else pad_to
+    if pad < B:
+        raise ValueError(f"pad_to = {pad_to}: less than the {B} members")
+    which = list(range(B)) + [0] * (pad - B)
+    dtype = states[0].x.dtype
+    state = _stack([states[k] for k in which])
+    t = np.asarray([t0[k] for k in which], np.float64)
+    te = np.asarray([t_end[k] if j < B else t0[k] for j, k in enumerate(which)], np.float64)
+    if sharding is not None:
+        state = jax.device_put(state, sharding)
+    spec, nlist = _covering_lists(model, spec, state, range(B), skin)
+    carry = _first_carries(model, stepper, state, nlist)
+    first = np.asarray([0 if step0 is None else step0[k] for k in which], np.int64)
+    step = first.copy()
+    rebuilds = np.zeros(pad, np.int64)
+    errors = [None] * pad
+    policy = Lockstep(steps=steps_per_report, dt_min=dt_min)
+    reallocs = 0
+    wall0 = time.perf_counter()
+
+    def put(a, dt):
+        a = jnp.asarray(a, dt)
+        return a if sharding is None else jax.device_put(a, sharding)
+
+    def run(at):
+        spec, nlist, state, carry, t, t_stop, step = at
+        return policy.advance(model, stepper, spec, state, nlist, carry, put(t, dtype), put(t_stop, dtype),
+                              put(step, jnp.int32))
+
+    def reallocate(at, result):
+        state, nlist, carry, st = result
+        nonlocal rebuilds
+        rebuilds += np.asarray(st.rebuilds)
+        over = np.flatnonzero(np.asarray(st.code) == OVERFLOW).tolist()
+        spec, nlist = _covering_lists(model, at[0], state, over, skin)
+        return spec, nlist, state, carry, np.asarray(st.t, np.float64), at[5], np.asarray(st.step, np.int64)
+
+    def overflowed(result, at, grows):
+        return SimulationError(f"neighbour capacity overflowed {reallocs + grows + 1} times; last spec {at[0]}")
+
+    while True:
+        t_stop = np.where([e is None for e in errors], te, t)  # a stopped member idles where it stopped
+        if not np.any(t < t_stop):
+            break
+        (state, nlist, carry, st), (spec, *_), grows = grow_until_fits(
+            run, (spec, nlist, state, carry, t, t_stop, step),
+            fits=lambda r: not np.any(np.asarray(r[3].code) == OVERFLOW), grow=reallocate,
+            limit=max_reallocs - reallocs, fail=overflowed)
+        reallocs += grows
+        t, step = np.asarray(st.t, np.float64), np.asarray(st.step, np.int64)
+        rebuilds += np.asarray(st.rebuilds)
+        codes, dts = np.asarray(st.code), np.asarray(st.dt)
+        for k in np.flatnonzero(codes != OK).tolist():
+            at = f"at t = {t[k]:.6e} s, step {step[k]}"
+            if codes[k] == NONFINITE:
+                msg = (f"non-finite field at {at}, first particle {int(st.bad[k])} (the state kept is the last "
+                       f"good one)")
+            elif codes[k] == DT_TOO_SMALL:
+                msg = f"time step {dts[k]:.3e} s fell below dt_min = {dt_min:.3e} s {at}"
+            else:
+                msg = f"stopped with code {int(codes[k])} {at}"
+            errors[k] = SimulationError(msg, _member(state, k), float(t[k]), int(step[k]))
+        if progress is not None:
+            on = (t < te) & np.asarray([e is None for e in errors])
+            lag = int(np.argmin(np.where(on, t, np.inf))) if on.any() else 0
+            progress(float(t[lag]), int(step[lag]), float(dts[lag]), int(rebuilds[:B].sum()))
+    return LockstepResult(states=[_member(state, k) for k in range(B)], lists=[_member(nlist, k) for k in range(B)],
+                          steps=(step - first)[:B].tolist(), rebuilds=rebuilds[:B].tolist(), errors=errors[:B],
+                          reallocations=reallocs, spec=spec, wall=time.perf_counter() - wall0)
+
+
+__all__ = ["simulate", "simulate_lockstep", "LockstepResult", "SimulationError"]
