@@ -329,7 +329,7 @@ def _qstar(args) -> int:
         if given:
             raise config.ConfigError(f"--resume DIR takes no {', '.join(given)}: the search's own request.json "
                                      f"defines it")
-        res = qstar.resume(args.resume)
+        res = qstar.resume(args.resume, batch=_batch(args.batch))
     else:
         if not args.out:
             raise config.ConfigError("give --out DIR (or --resume DIR)")
@@ -340,7 +340,8 @@ def _qstar(args) -> int:
             raise config.ConfigError(f"--bracket = {a['bracket']!r}: give two numbers q_lo,q_hi")
         res = qstar.sweep(a["material"], radii, speeds, args.out, angle=a["angle"], particles=a["particles"],
                           projectile_particles=a["projectile_particles"], bracket=bracket,
-                          iterations=a["iterations"], seed=a["seed"], trials_per_round=args.trials_per_round)
+                          iterations=a["iterations"], seed=a["seed"], trials_per_round=args.trials_per_round,
+                          batch=_batch(args.batch))
     print(json.dumps([{k: r[k] for k in ("radius_m", "speed_m_s", "regime", "QstarD_J_per_kg", "QstarD_ba99_J_per_kg",
                                          "ratio_to_ba99")} for r in res], indent=2))
     return 0
@@ -515,6 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="trials per round, equally spaced in ln q inside the bracket (default: the number of "
                          "jax.distributed processes, so 1, bisection, in one process)")
     qs.add_argument("--seed", type=int, help=f"flaw and lattice seed (default {d['seed']})")
+    qs.add_argument("--batch", help="trials of a round (on one process) whose fragmentation phases step together "
+                                    "in one lockstep batch, as jaxsph ensemble --batch; auto (default): one after "
+                                    "the other on a CPU, all on a GPU; may differ on --resume")
     qs.add_argument("--out", help="output directory (new or empty)")
     qs.add_argument("--resume", metavar="DIR", help="continue the search in DIR: finished trials are read back")
     _distributed_flags(qs, "each round's trials are split over the processes")

@@ -222,6 +222,36 @@ def test_lockstep_members_take_the_steps_they_take_alone():
         assert np.array_equal(np.asarray(nl.idx), np.asarray(_member(nlist, k).idx)), k
 
 
+# slow: ~30 s of compilation (two specs of the batch)
+@pytest.mark.slow
+def test_simulate_lockstep_grows_too_small_capacities_and_isolates_a_failing_member():
+    """simulate_lockstep given capacities too small for the members grows them before the first
+    derivative (no step from an overflowed list): the result equals the batch given the right ones.
+    A member whose state holds a NaN stops with a non-finite error naming it; the other member's
+    run is unchanged."""
+    import dataclasses
+
+    from jaxsph.sph.simulate import simulate_lockstep
+
+    states, model, stepper = _impact_members([15.0, 60.0], [0, 1])
+    spec = neighbors.covering(model.space, [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=0.2,
+                                                               batch_size=model.batch_size)[0] for s in states])
+    ref = simulate_lockstep(model, stepper, states, [0.0, 0.0], [0.02, 0.02], spec=spec)
+    small = dataclasses.replace(spec, max_neighbors=16)
+    got = simulate_lockstep(model, stepper, states, [0.0, 0.0], [0.02, 0.02], spec=small)
+    assert got.spec.max_neighbors >= spec.max_neighbors // 2 and got.errors == [None, None]
+    assert got.steps == ref.steps and min(ref.steps) > 5
+    for a, b in zip(ref.states, got.states):
+        for name in ("x", "v", "rho", "u", "S", "damage"):
+            x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+            assert np.max(np.abs(x - y)) <= 1e-12 * max(1e-300, np.max(np.abs(x))), name
+    bad = dataclasses.replace(states[1], u=states[1].u.at[7].set(jnp.nan))
+    res = simulate_lockstep(model, stepper, [states[0], bad], [0.0, 0.0], [0.02, 0.02], spec=spec)
+    assert res.errors[0] is None and "non-finite field" in str(res.errors[1])
+    assert res.steps[0] == ref.steps[0] and res.steps[1] == 0
+    assert np.array_equal(np.asarray(res.states[0].x), np.asarray(ref.states[0].x))
+
+
 # slow: a fresh process with four host devices compiles both policies (~40 s on 2 cores)
 @pytest.mark.slow
 def test_lockstep_sharded_over_devices_equals_its_members_alone(tmp_path):

@@ -196,11 +196,12 @@ def test_cli_bad_input_names_the_flag(tmp_path, capsys):
     cases += [(["--out", tmp_path / "d", "--radii", "10,10"], "--radii [10.0, 10.0]: a value is repeated"),
               (["--out", tmp_path / "e", "--angle", "95"], "--angle = 95.0: must lie in [0, 90)"),
               (["--out", tmp_path / "f", "--particles", "0"], "--particles = 0"),
-              (["--out", tmp_path / "g", "--iterations", "-2"], "--iterations = -2")]
+              (["--out", tmp_path / "g", "--iterations", "-2"], "--iterations = -2"),
+              (["--out", tmp_path / "h", "--batch", "0"], "--batch = 0")]
     for extra, message in cases:
         assert cli.main(["qstar", "--quiet", *map(str, extra)]) == 2, extra
         assert message in capsys.readouterr().err, extra
-    assert not any((tmp_path / d).exists() for d in "abcdefg")  # nothing written
+    assert not any((tmp_path / d).exists() for d in "abcdefgh")  # nothing written
 
 
 # A search small enough for the slow set: 150 target particles, 3 trials (~35 s on 2 cores)
@@ -272,3 +273,25 @@ def test_two_processes_run_each_round_together(search, tmp_path):
     assert "member 000" in (r1 / "ensemble.0.log").read_text()
     assert "member 001" in (r1 / "ensemble.1.log").read_text()
     assert "member 001" not in (r1 / "ensemble.0.log").read_text()
+
+
+# slow: a real search of 4 trials, and a batch size that compiles once more (~90 s on 2 cores)
+@pytest.mark.slow
+def test_a_round_of_trials_in_one_lockstep_batch_gives_the_same_search(search, tmp_path):
+    """--trials-per-round 2 --batch 2: each round's two trials step together (runner.run_lockstep); the
+    search's table equals the one of the trials run one after the other to round-off."""
+    one, lock = tmp_path / "one", tmp_path / "lock"
+    assert cli.main([*SEARCH, "--out", str(one), "--trials-per-round", "2"]) == 0
+    assert cli.main([*SEARCH, "--out", str(lock), "--trials-per-round", "2", "--batch", "2"]) == 0
+    import csv
+
+    a, b = (list(csv.DictReader(open(d / "qstar.csv", newline=""))) for d in (one, lock))
+    assert len(a) == len(b) == 4
+    for x, y in zip(a, b):
+        for k in x:
+            try:
+                assert float(x[k]) == pytest.approx(float(y[k]), rel=1e-9), k
+            except ValueError:  # a text cell (the regime, the directory)
+                assert x[k].replace(str(one), "") == y[k].replace(str(lock), ""), k
+    log = (lock / "v5000_R10" / "round01" / "ensemble.log").read_text()
+    assert "members 000, 001: fragmentation phases in one lockstep batch" in log

@@ -287,7 +287,7 @@ def _close_rows(a, b):
             assert (np.isnan(fx) and np.isnan(fy)) or fx == pytest.approx(fy, rel=1e-9, abs=1e-12), (k, x[k], y[k])
 
 
-def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itself(tmp_path):
+def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itself(tmp_path, monkeypatch):
     """runner.run_lockstep: a run to 0.005 s and one to 0.01 s step together, then the second alone (the
     batch re-stacked); each leaves the directory and the steps of its own run, its states equal to
     round-off (1e-12 relative: the same steps, the pair sums in another order); a job whose directory
@@ -311,6 +311,44 @@ def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itsel
     log = (tmp_path / "b" / "run.log").read_text()
     assert "run b: output t = 0.01 s, step" in log and "run b: done: t = 0.01 s" in log
     assert [r["step"] for r in res[1]["history"]] == [r["step"] for r in alone["history"]]
+    # the batch fails in its second round: the run that had already left it keeps its result
+    import jaxsph.sph.simulate as sim
+
+    real, calls = sim.simulate_lockstep, []
+
+    def failing(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("the batch's capacities could not grow (test)")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(sim, "simulate_lockstep", failing)
+    again = runner.run_lockstep([runner.Job(config.loads(t), t, str(tmp_path / d)) for t, d in
+                                 ((short, "a2"), (TINY, "b2"))], progress=False)
+    assert again[0]["t"] == 0.005 and "done: t = 0.005 s" in (tmp_path / "a2" / "run.log").read_text()
+    assert isinstance(again[1], RuntimeError) and "could not grow (test)" in str(again[1])
+
+
+def test_a_float32_run_ends_at_an_output_time_that_float32_cannot_hold(tmp_path):
+    """float32(0.005) < 0.005: the engine stops there, and the drivers must count that as the output
+    time (they looped forever before, taking steps of 0 s)."""
+    from jaxsph.impact import config, runner
+
+    res = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
+    assert res["t"] == 0.01 and len(res["snapshots"]) == 3 and res["state"].x.dtype == np.float32
+
+
+TINY32 = TINY.replace('name = "tiny"', 'name = "tiny"\nprecision = "float32"')
+
+
+# slow: the batch in float32 compiles once more (~25 s on 2 cores)
+@pytest.mark.slow
+def test_a_float32_batch_ends_at_an_output_time_that_float32_cannot_hold(tmp_path):
+    from jaxsph.impact import config, runner
+
+    seq = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
+    lock = runner.run_lockstep([runner.Job(config.loads(TINY32), TINY32, str(tmp_path / "lock"))], progress=False)[0]
+    assert lock["t"] == 0.01 and lock["steps"] == seq["steps"] and len(lock["snapshots"]) == 3
 
 
 # slow: 40 s on 2 cores (two batch sizes compile, and the resume); the runner-level test above is the

@@ -139,7 +139,7 @@ def check_rounds(iterations, trials_per_round) -> tuple[int, int]:
 def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angle: float = 45.0,
                particles: int = 2000, projectile_particles: int = 30, bracket=(0.3, 3.0), iterations: int = 4,
                seed: int = 0, trials_per_round: int | None = None, resume: bool = False,
-               trials: list | None = None) -> dict:
+               trials: list | None = None, batch=None) -> dict:
     """Q*_D [J/kg] of ``material`` at ``radius`` [m] and ``speed`` [m/s] (module docstring).
 
     Round 0 runs the bracket ends; each of the ``iterations`` rounds after it runs ``trials_per_round``
@@ -148,6 +148,8 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
     phase "sph") in ``out_dir/roundNN/`` whose members differ only in the projectile's radius, so they
     share their compiled programs and, under ``jax.distributed``, run on different processes at once.
     ``resume``: rounds already in ``out_dir`` are resumed (finished trials are read, not rerun).
+    ``batch``: the sweep's (:func:`jaxsph.impact.sweep.batch_size`; auto: a process's trials of a round
+    step as one lockstep batch on an accelerator, one after the other on a CPU).
     Appends each :class:`Trial` to ``trials``; raises ConfigError when the bracket does not bracket 0.5."""
     lo, hi = check_bracket(bracket)
     iterations, k = check_rounds(iterations, trials_per_round)
@@ -172,14 +174,14 @@ def find_qstar(material: str, radius: float, speed: float, out_dir: str, *, angl
         sweep_mod.barrier("jaxsph qstar: round looked")
         if resume and started:
             _check_round(rdir, members, text)
-            res = sweep_mod.resume(rdir, progress=False)
+            res = sweep_mod.resume(rdir, progress=False, batch=batch)
         else:
             if cleared and jax.process_index() == 0:
                 shutil.rmtree(rdir, ignore_errors=True)  # a failure shows below, on every process
             sweep_mod.barrier("jaxsph qstar: round cleared")
             if cleared and os.path.exists(rdir):
                 raise sweep_mod.SweepError(f"--resume: could not clear the half-written round {rdir}; remove it")
-            res = sweep_mod.start(text, rdir, members, phase="sph", progress=False)
+            res = sweep_mod.start(text, rdir, members, phase="sph", progress=False, batch=batch)
         if len(res["rows"]) != len(members):  # a trial failed on another process: stop on every one
             raise sweep_mod.SweepError(f"{rdir}: {len(members) - len(res['rows'])} trial(s) did not finish (their "
                                        f"errors are in ensemble.*.log); continue with jaxsph qstar --resume")
@@ -256,9 +258,10 @@ REQUEST = "request.json"  # the search's own arguments: what --resume continues
 TRIAL_FILE = "qstar_trial.json"  # beside a trial's member.json: its q and measured M_LR/M_tot
 
 
-def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
+def sweep(material: str, radii, speeds, out_dir: str, *, batch=None, **kw) -> list[dict]:
     """``find_qstar`` for every radius x speed; writes request.json, qstar.csv, qstar.json and qstar.png.
-    ``kw``: ``find_qstar``'s keyword arguments."""
+    ``kw``: ``find_qstar``'s keyword arguments; ``batch`` (how the trials run, not part of the search's
+    definition): theirs."""
     if os.path.exists(out_dir) and os.listdir(out_dir):
         raise runner.RunError(f"output directory {out_dir!r} is not empty (continue a search with --resume)")
     radii, speeds = [float(r) for r in radii], [float(v) for v in speeds]
@@ -274,6 +277,7 @@ def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
     for v in speeds:
         energetics.qstar_law(material, v)  # a material without a BA99 law fails here, before any run
     check_bracket(kw.get("bracket", (0.3, 3.0)))
+    sweep_mod.batch_size(batch, 1)
     _check_trials(material, radii, speeds, kw)
     # resolved now, so that a resume with another number of processes replays the same rounds
     kw["trials_per_round"] = check_rounds(kw.get("iterations", 4), kw.get("trials_per_round"))[1]
@@ -284,10 +288,10 @@ def sweep(material: str, radii, speeds, out_dir: str, **kw) -> list[dict]:
         os.makedirs(out_dir, exist_ok=True)
         io.write_json(os.path.join(out_dir, REQUEST), request)
     sweep_mod.barrier("jaxsph qstar: directory")
-    return _search(request, out_dir, resume=False)
+    return _search(request, out_dir, resume=False, batch=batch)
 
 
-def resume(out_dir: str) -> list[dict]:
+def resume(out_dir: str, *, batch=None) -> list[dict]:
     """Continue the Q*_D search in ``out_dir`` (killed at any point): finished trials are read back and
     the bisection replays them, unfinished trials resume or start; the result equals an uninterrupted
     search's."""
@@ -296,13 +300,14 @@ def resume(out_dir: str) -> list[dict]:
         raise runner.RunError(f"--resume {out_dir!r}: no {REQUEST} (not a jaxsph qstar directory)")
     with open(path, encoding="utf-8") as f:
         request = json.load(f)
-    return _search(request, out_dir, resume=True)
+    sweep_mod.batch_size(batch, 1)
+    return _search(request, out_dir, resume=True, batch=batch)
 
 
 _KWARGS = ("angle", "particles", "projectile_particles", "bracket", "iterations", "seed", "trials_per_round")
 
 
-def _search(request: dict, out_dir: str, *, resume: bool) -> list[dict]:
+def _search(request: dict, out_dir: str, *, resume: bool, batch=None) -> list[dict]:
     material = request["material"]
     kw = {k: request[k] for k in _KWARGS if k in request}
     trials: list[Trial] = []
@@ -311,7 +316,7 @@ def _search(request: dict, out_dir: str, *, resume: bool) -> list[dict]:
         for r in request["radii_m"]:
             try:
                 results.append(find_qstar(material, r, v, os.path.join(out_dir, f"v{_point_name(v)}_R{_point_name(r)}"),
-                                          trials=trials, resume=resume, **kw))
+                                          trials=trials, resume=resume, batch=batch, **kw))
             except _config.ConfigError as e:
                 if str(e).startswith("--resume"):
                     raise

@@ -303,16 +303,12 @@ class _Segments:
         self.index += 1
         return path
 
-    def begin(self, spec=None) -> list[float]:
-        """Snapshot 0 of a fresh run (its lists allocated, or built with ``spec`` where given); returns
-        the output times still to run."""
+    def begin(self) -> list[float]:
+        """Snapshot 0 of a fresh run (its lists allocated); returns the output times still to run."""
         cfg, state = self.cfg, self.state
         if not self.resume:
-            if spec is None:
-                self.spec, nl0 = neighbors.allocate(self.model.space, state.x, state.h, state.active,
-                                                    skin_fraction=cfg.run.skin, batch_size=self.model.batch_size)
-            else:
-                self.spec, nl0 = spec, neighbors.build(spec, self.model.space, state.x, state.h, state.active)
+            self.spec, nl0 = neighbors.allocate(self.model.space, state.x, state.h, state.active,
+                                                skin_fraction=cfg.run.skin, batch_size=self.model.batch_size)
             self._write(state, 0.0, 0, 0.0, nl0)
             self.history.append(diagnostics(state, self.model, 0.0, 0, 0.0, 0.0, 0))
             io.write_csv(self.diag_path, self.history, DIAGNOSTICS)
@@ -392,35 +388,42 @@ def run_lockstep(jobs, *, progress: bool = True, batch: int | None = None, shard
     output as one batch (:func:`jaxsph.sph.simulate.simulate_lockstep`): at each round every running
     member steps to its own next output time, in one compiled loop, and writes it.  ``batch`` caps the
     members of one batch (None: all).  Members leave the batch at their own end (auto end, t_max, end
-    time); the batch is then re-stacked from the running members, padded to a power of two (times the
-    devices of ``sharding``), so a shrinking batch compiles for few sizes.  Returns, job by job, run's
-    result or the exception that stopped that job (the others go on).
+    time); the batch is then re-stacked from the running members, padded to a power of two (rounded up
+    to a multiple of the devices of ``sharding``), so a shrinking batch compiles for few sizes.  The jobs
+    share a precision.  Returns, job by job, run's result or the exception that stopped that job (the
+    others go on; a run that has left the batch keeps its result whatever happens to the batch later).
 
     The members' capacities are the covering of theirs; a member's snapshots record them, and its list is
     rebuilt at each output (as in :func:`run`), so a member's steps are those of its own run with those
-    capacities.  Against :func:`run` with its own capacities the states differ by round-off (another
-    order of the pair sums), which the damage dynamics amplify over a long run (BENCHMARKS.md)."""
+    capacities, unless the shared capacities grow in the middle of a segment (every member's list is
+    then rebuilt: :func:`jaxsph.sph.simulate.simulate_lockstep`).  Against :func:`run` with its own
+    capacities the states differ by round-off (another order of the pair sums), which the damage
+    dynamics amplify over a long run (BENCHMARKS.md).  Each run's run.log gets its start, outputs,
+    and end, the output and end lines prefixed with its ``label``; the batch's progress lines go to the
+    caller's log.  A run's ``wall_s`` is an equal share of the batch's wall time."""
     from jaxsph.sph.simulate import simulate_lockstep
 
+    if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+        raise ValueError(f"run_lockstep: batch = {batch!r}: an integer >= 1, or None (all)")
     results: list = [None] * len(jobs)
     segs = {}
-    for i, job in enumerate(jobs):
-        try:
-            segs[i] = _open(job)
-        except Exception as exc:  # a job that cannot start does not stop the batch
-            results[i] = exc
     groups: dict = {}
-    for i, seg in segs.items():
-        groups.setdefault(lockstep_key(seg), []).append(i)
+    for i, job in enumerate(jobs):
+        try:  # a job that cannot start does not stop the others
+            seg = _open(job)
+            if segs and seg.cfg.run.precision != next(iter(segs.values())).cfg.run.precision:
+                raise RunError(f"{job.out_dir}: run.precision = {seg.cfg.run.precision!r} differs from the batch's "
+                               f"first run's (the runs of one call share a precision)")
+            groups.setdefault(lockstep_key(seg), []).append(i)
+            segs[i] = seg
+        except Exception as exc:
+            results[i] = exc
+    if segs:  # each start set the precision: back to the batch's
+        jax.config.update("jax_enable_x64", next(iter(segs.values())).cfg.run.precision == "float64")
     for members in groups.values():
         for a in range(0, len(members), batch or len(members)):
-            chunk = members[a:a + (batch or len(members))]
-            try:
-                _run_batch(jobs, segs, chunk, results, progress, sharding, simulate_lockstep)
-            except Exception as exc:  # the batch's capacities could not grow (or worse): its unfinished runs
-                for i in chunk:
-                    if results[i] is None:
-                        results[i] = exc
+            _run_batch(jobs, segs, members[a:a + (batch or len(members))], results, progress, sharding,
+                       simulate_lockstep)
     return results
 
 
@@ -448,11 +451,14 @@ def _open(job: Job) -> "_Segments":
 
 
 def _pad(n: int, devices: int) -> int:
+    """The batch size for n running members: the next power of two, rounded up to a multiple of the
+    devices (the sharded member axis must divide evenly)."""
     size = 1 << max(0, n - 1).bit_length()
     return -(-size // devices) * devices
 
 
 def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockstep) -> None:
+    """One lockstep batch of the started runs ``members`` (indices of ``jobs``); fills ``results``."""
     first = segs[members[0]]
     cfg = first.cfg
     spec = neighbors.covering(first.model.space, [segs[i].spec for i in members])
@@ -464,8 +470,20 @@ def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockst
     names = ", ".join(jobs[i].label or jobs[i].out_dir for i in members)
     where = f", member axis over {devices} devices" if devices > 1 else ""
     log.info(f"lockstep batch of {len(members)} runs ({names}): {first.state.n} particles each{where}, spec {spec}")
-    running = [i for i in members if segs[i].remaining]
     wall0 = time.perf_counter()
+    opened = sum(segs[i].open_s for i in members)
+
+    def finish(i):
+        # a run's result as soon as it leaves the batch, so that a later failure of the batch cannot take it
+        with log_to(os.path.join(segs[i].out_dir, "run.log"), echo=False):
+            results[i] = segs[i].finish()
+        # an equal share of the batch's wall time so far, its start included
+        results[i].update(wall_s=(opened + time.perf_counter() - wall0) / len(members),
+                          lockstep={"members": len(members), "wall_s": opened + time.perf_counter() - wall0})
+
+    running = []
+    for i in members:
+        (running.append if segs[i].remaining else finish)(i)
     try:
         while running:
             res = simulate_lockstep(first.model, first.stepper, [segs[i].state for i in running],
@@ -477,25 +495,28 @@ def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockst
             still = []
             for k, i in enumerate(running):
                 seg = segs[i]
-                with log_to(os.path.join(seg.out_dir, "run.log"), echo=False):
-                    if res.errors[k] is not None:
-                        seg._say(f"stopped: {res.errors[k]}")
-                        results[i] = res.errors[k]
-                        continue
-                    t_out = seg.remaining.pop(0)
-                    sinfo = {"steps": res.steps[k], "rebuilds": res.rebuilds[k], "spec": spec,
-                             "reallocations": res.reallocations}
-                    if not seg.record(res.states[k], res.lists[k], t_out, sinfo) and seg.remaining:
+                try:
+                    with log_to(os.path.join(seg.out_dir, "run.log"), echo=False):
+                        if res.errors[k] is not None:
+                            seg._say(f"stopped: {res.errors[k]}")
+                            results[i] = res.errors[k]
+                            continue
+                        t_out = seg.remaining.pop(0)
+                        sinfo = {"steps": res.steps[k], "rebuilds": res.rebuilds[k], "spec": spec,
+                                 "reallocations": res.reallocations}
+                        ended = seg.record(res.states[k], res.lists[k], t_out, sinfo) or not seg.remaining
+                    if ended:
+                        finish(i)
+                    else:
                         still.append(i)
+                except Exception as exc:  # this run's outputs could not be written: it alone stops
+                    results[i] = exc
             if len(still) < len(running):
-                log.info(f"lockstep batch: {len(running) - len(still)} run(s) ended, {len(still)} go on")
+                log.info(f"lockstep batch: {len(running) - len(still)} run(s) left the batch, {len(still)} go on")
             running = still
+    except Exception as exc:  # the batch could not go on (its capacities could not grow, ...): the runs still in it
+        for i in running:
+            if results[i] is None:
+                results[i] = exc
     finally:
         prog.close()
-    wall = time.perf_counter() - wall0 + sum(segs[i].open_s for i in members)
-    for i in members:
-        if results[i] is None:
-            with log_to(os.path.join(segs[i].out_dir, "run.log"), echo=False):
-                results[i] = segs[i].finish()
-            # a member's share of the batch (the members' walls add up to the batch's)
-            results[i].update(wall_s=wall / len(members), lockstep={"members": len(members), "wall_s": wall})

@@ -35,8 +35,9 @@ members in one batch: their fragmentation phases step together through ``runner.
 masked and, as they end, left out of the re-stacked batch), the member axis sharded over the
 process's devices; then each member's handoff, N-body phase and analysis run one after the other.
 A member of a batch leaves the directory it would leave alone, with the capacities covering the
-batch's; its states equal its own run's to round-off (tests/test_sweep.py), and a member's
-``wall_s`` is its share of the batch's wall time plus its own later phases.  Several processes
+batch's; its states equal its own run's to round-off (tests/test_sweep.py) unless the shared
+capacities grow mid-segment (``runner.run_lockstep``), and a member's ``wall_s`` is its share of
+the batch's wall time plus its own later phases.  Several processes
 (``jax.distributed``, one per host or GPU) split the members by ``jax.process_index()`` (member k
 runs on process k mod P) and meet at a barrier before process 0 writes the tables; the directory
 must be on a file system every process sees.
@@ -403,7 +404,6 @@ def _run(text: str, spec: dict, out_dir: str, progress: bool, batch=None) -> dic
                 say(f"[{k + 1}/{len(todo)}] {m.describe()}: M_LR/M_tot = {row['M_LR_over_M_tot']:.4f}, "
                     f"M_LF/M_tot = {row['M_LF_over_M_tot']:.4f}, {row['bodies']} bodies, {row['wall_s']:.1f} s; "
                     f"process memory {_resident_mib():.0f} MiB (peak {_peak_mib():.0f} MiB)")
-            _release_if_crowded(say)
         barrier("jaxsph ensemble: members")
         rows = [r for r in (_read_member(out_dir, m) for m in members) if r is not None]
         if jax.process_index() == 0 and rows:
@@ -521,6 +521,7 @@ def _run_members(text: str, members: list[Member], out_dir: str, phase: str, dia
         except Exception as exc:
             row = exc
         rows.append(row)
+        _release_if_crowded(logger.info)  # between members' N-body phases too, not only between batches
     return rows
 
 

@@ -108,7 +108,9 @@ def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float,
     for t_out in outs:
         # t_out as an array: a Python float would be a static argument and recompile per output
         t_next = jnp.asarray(t_out, dtype)
-        while float(t) < t_out:
+        # against the end as the state's precision holds it: in float32 the loop stops at float32(t_out),
+        # which may lie below t_out (0.005, 0.01), and a float64 test would call it again forever
+        while float(t) < float(t_next):
             (state, nlist, carry, st), (spec, *_), grows = grow_until_fits(
                 run, (spec, nlist, state, carry, t, step), fits=lambda r: int(r[3].code) != OVERFLOW,
                 grow=reallocate, limit=max_reallocs - reallocs, fail=overflowed)
@@ -158,17 +160,23 @@ def _member(tree, k: int):
     return jax.tree_util.tree_map(lambda a: a[k], tree)
 
 
-def _covering_lists(model: Model, spec: CellListSpec, state: ParticleState, members, skin: float):
-    """(spec, lists) of the batched ``state``: ``spec`` where every member's list fits it, else the
-    covering of ``spec`` and the capacities allocated for the ``members`` (indices) that overflowed."""
-    nlist = _build_all(spec, model.space, state)
-    over = [k for k in members if bool(nlist.overflow[k])]
-    if not over:
-        return spec, nlist
-    grown = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin, batch_size=model.batch_size,
-                                minimum=spec)[0] for s in (_member(state, k) for k in over)]
-    spec = neighbors.covering(model.space, [spec, *grown])
-    return spec, _build_all(spec, model.space, state)
+def _covering_lists(model: Model, spec: CellListSpec, state: ParticleState, members, skin: float,
+                    limit: int = 10):
+    """(spec, lists) of the batched ``state`` that fit every one of the ``members`` (indices): ``spec``
+    where it does, else grown to the covering of ``spec`` and the capacities allocated for each member
+    that overflowed, and checked again (on the covering grid a member's ranges can be longer than on
+    its own), at most ``limit`` times."""
+    for _ in range(limit):
+        nlist = _build_all(spec, model.space, state)
+        over = [k for k in members if bool(nlist.overflow[k])]
+        if not over:
+            return spec, nlist
+        grown = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin,
+                                    batch_size=model.batch_size, minimum=spec)[0]
+                 for s in (_member(state, k) for k in over)]
+        spec = neighbors.covering(model.space, [spec, *grown])
+    raise SimulationError(f"the batch's shared neighbour capacities still overflow after {limit} re-allocations "
+                          f"(members {over}); last spec {spec}")
 
 
 @dataclasses.dataclass
@@ -195,10 +203,13 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
     The members share ``model``, ``stepper`` and the capacities: ``spec`` covers every member's
     (:func:`jaxsph.sph.neighbors.covering`) and grows, for the whole batch, when a member's list
     overflows; the batch then goes on from each member's last good state, as :func:`simulate` does
-    for one run.  Each member starts from a fresh list and a fresh stepper carry, as a
-    :func:`simulate` call does, and takes the steps ``Adaptive`` would take for it alone with
-    those capacities.  A member that stops with a non-finite field or too small a step is
-    reported in ``errors`` and idles; the others go on.  ``pad_to`` >= len(states) pads the batch
+    for one run (at most ``max_reallocs`` times per call, for the batch).  Each member starts from a
+    fresh list and a fresh stepper carry, as a :func:`simulate` call does, and takes the steps
+    ``Adaptive`` would take for it alone with those capacities -- except after a re-allocation in
+    the middle of the call, which rebuilds every member's list (the lists share their shapes) off
+    the others' own schedule, and a fresh list's budget caps the next step differently: a
+    difference of the size of the time-stepping error, not of round-off.  A member that stops with
+    a non-finite field or too small a step is reported in ``errors`` and idles; the others go on.  ``pad_to`` >= len(states) pads the batch
     with idle copies of member 0 (so that a shrinking batch compiles for few sizes);
     ``sharding`` (a ``jax.sharding.Sharding`` of the member axis) places the batch on devices.
     ``step0``: each member's steps before this call (progress and messages count from them).
@@ -211,11 +222,12 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
     dtype = states[0].x.dtype
     state = _stack([states[k] for k in which])
     t = np.asarray([t0[k] for k in which], np.float64)
-    te = np.asarray([t_end[k] if j < B else t0[k] for j, k in enumerate(which)], np.float64)
+    # the end as the state's precision holds it: the loop stops at float32(t_end), which may lie below t_end
+    te = np.asarray([t_end[k] if j < B else t0[k] for j, k in enumerate(which)], dtype).astype(np.float64)
     if sharding is not None:
         state = jax.device_put(state, sharding)
     spec, nlist = _covering_lists(model, spec, state, range(B), skin)
-    carry = _first_carries(model, stepper, state, nlist)
+    carry = _first_carries(model, stepper, state, nlist)  # from lists that fit: no overflowed derivative
     first = np.asarray([0 if step0 is None else step0[k] for k in which], np.int64)
     step = first.copy()
     rebuilds = np.zeros(pad, np.int64)
@@ -233,30 +245,11 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
         return policy.advance(model, stepper, spec, state, nlist, carry, put(t, dtype), put(t_stop, dtype),
                               put(step, jnp.int32))
 
-    def reallocate(at, result):
-        state, nlist, carry, st = result
-        nonlocal rebuilds
-        rebuilds += np.asarray(st.rebuilds)
-        over = np.flatnonzero(np.asarray(st.code) == OVERFLOW).tolist()
-        spec, nlist = _covering_lists(model, at[0], state, over, skin)
-        return spec, nlist, state, carry, np.asarray(st.t, np.float64), at[5], np.asarray(st.step, np.int64)
-
-    def overflowed(result, at, grows):
-        return SimulationError(f"neighbour capacity overflowed {reallocs + grows + 1} times; last spec {at[0]}")
-
-    while True:
-        t_stop = np.where([e is None for e in errors], te, t)  # a stopped member idles where it stopped
-        if not np.any(t < t_stop):
-            break
-        (state, nlist, carry, st), (spec, *_), grows = grow_until_fits(
-            run, (spec, nlist, state, carry, t, t_stop, step),
-            fits=lambda r: not np.any(np.asarray(r[3].code) == OVERFLOW), grow=reallocate,
-            limit=max_reallocs - reallocs, fail=overflowed)
-        reallocs += grows
+    def note_failures(state, st):
+        """Record the members that stopped for another reason than an overflow; they idle from now on."""
         t, step = np.asarray(st.t, np.float64), np.asarray(st.step, np.int64)
-        rebuilds += np.asarray(st.rebuilds)
         codes, dts = np.asarray(st.code), np.asarray(st.dt)
-        for k in np.flatnonzero(codes != OK).tolist():
+        for k in np.flatnonzero((codes != OK) & (codes != OVERFLOW)).tolist():
             at = f"at t = {t[k]:.6e} s, step {step[k]}"
             if codes[k] == NONFINITE:
                 msg = (f"non-finite field at {at}, first particle {int(st.bad[k])} (the state kept is the last "
@@ -266,10 +259,41 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
             else:
                 msg = f"stopped with code {int(codes[k])} {at}"
             errors[k] = SimulationError(msg, _member(state, k), float(t[k]), int(step[k]))
+
+    def stops(t):
+        return np.where([e is None for e in errors], te, t)  # a failed member idles where it stopped
+
+    def reallocate(at, result):
+        # the overflowed members stopped at their last good state; the others may have gone on
+        state, nlist, carry, st = result
+        nonlocal rebuilds
+        rebuilds += np.asarray(st.rebuilds)
+        note_failures(state, st)  # a member that failed in the same call must not run again
+        over = np.flatnonzero(np.asarray(st.code) == OVERFLOW).tolist()
+        spec, nlist = _covering_lists(model, at[0], state, over, skin)
+        t = np.asarray(st.t, np.float64)
+        return spec, nlist, state, carry, t, stops(t), np.asarray(st.step, np.int64)
+
+    def overflowed(result, at, grows):
+        return SimulationError(f"neighbour capacity overflowed {reallocs + grows + 1} times in one segment of the "
+                               f"batch (the limit is shared by its members); last spec {at[0]}")
+
+    while True:
+        t_stop = stops(t)
+        if not np.any(t < t_stop):
+            break
+        (state, nlist, carry, st), (spec, *_), grows = grow_until_fits(
+            run, (spec, nlist, state, carry, t, t_stop, step),
+            fits=lambda r: not np.any(np.asarray(r[3].code) == OVERFLOW), grow=reallocate,
+            limit=max_reallocs - reallocs, fail=overflowed)
+        reallocs += grows
+        t, step = np.asarray(st.t, np.float64), np.asarray(st.step, np.int64)
+        rebuilds += np.asarray(st.rebuilds)
+        note_failures(state, st)
         if progress is not None:
             on = (t < te) & np.asarray([e is None for e in errors])
             lag = int(np.argmin(np.where(on, t, np.inf))) if on.any() else 0
-            progress(float(t[lag]), int(step[lag]), float(dts[lag]), int(rebuilds[:B].sum()))
+            progress(float(t[lag]), int(step[lag]), float(np.asarray(st.dt)[lag]), int(rebuilds[:B].sum()))
     return LockstepResult(states=[_member(state, k) for k in range(B)], lists=[_member(nlist, k) for k in range(B)],
                           steps=(step - first)[:B].tolist(), rebuilds=rebuilds[:B].tolist(), errors=errors[:B],
                           reallocations=reallocs, spec=spec, wall=time.perf_counter() - wall0)
