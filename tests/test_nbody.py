@@ -472,3 +472,19 @@ def test_diverging_escapers_leave_the_arrays_but_a_pair_on_collision_course_stay
     fb = ra.final_bodies(res)
     assert res.history[-1]["merges"] == 1 and len(fb["m"]) == 2 + k
     assert abs(fb["m"].sum() / m.sum() - 1) < 1e-15
+
+
+def test_a_float32_phase_ends_at_an_output_time_that_float32_cannot_hold():
+    """float32(0.005) and float32(0.01) lie below 0.005 and 0.01: the segment stops there, and the
+    driver must count that as the output (it called the segment again forever before)."""
+    jax.config.update("jax_enable_x64", False)
+    try:
+        m = np.array([1e12, 1e12], np.float32)
+        s = sp.make_spheres(np.array([[0, 0, 0], [1000.0, 0, 0]], np.float32), np.zeros((2, 3), np.float32), m,
+                            sp.radius_from_mass(m, 2700.0).astype(np.float32))
+        assert s.x.dtype == np.float32
+        model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(), dt_max=0.002)
+        res = ra.run(model, s, 0.01, outputs=[0.005], log=lambda msg: None)
+        assert [r["t"] for r in res.history] == pytest.approx([0.005, 0.01], rel=1e-6)
+    finally:
+        jax.config.update("jax_enable_x64", True)
