@@ -26,6 +26,14 @@ def _release_compiled_code():
     gc.collect()
 
 
+@pytest.fixture(autouse=True)
+def _float64_after_each_test():
+    """A run sets the precision of its config (``jax_enable_x64``) for the process; a float32 run must
+    not leave the tests after it in float32 (the verification gates were measured in float64)."""
+    yield
+    jax.config.update("jax_enable_x64", True)
+
+
 XDMF_SCHEMA = os.path.join(os.path.dirname(__file__), "data", "xdmf3-subset.xsd")
 
 

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -334,7 +335,10 @@ def test_a_float32_run_ends_at_an_output_time_that_float32_cannot_hold(tmp_path)
     time (they looped forever before, taking steps of 0 s)."""
     from jaxsph.impact import config, runner
 
-    res = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
+    try:
+        res = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
+    finally:
+        jax.config.update("jax_enable_x64", True)  # the run set its own precision: the later tests want float64
     assert res["t"] == 0.01 and len(res["snapshots"]) == 3 and res["state"].x.dtype == np.float32
 
 
@@ -346,8 +350,12 @@ TINY32 = TINY.replace('name = "tiny"', 'name = "tiny"\nprecision = "float32"')
 def test_a_float32_batch_ends_at_an_output_time_that_float32_cannot_hold(tmp_path):
     from jaxsph.impact import config, runner
 
-    seq = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
-    lock = runner.run_lockstep([runner.Job(config.loads(TINY32), TINY32, str(tmp_path / "lock"))], progress=False)[0]
+    try:
+        seq = runner.run(config.loads(TINY32), TINY32, str(tmp_path / "seq"), progress=False)
+        lock = runner.run_lockstep([runner.Job(config.loads(TINY32), TINY32, str(tmp_path / "lock"))],
+                                   progress=False)[0]
+    finally:
+        jax.config.update("jax_enable_x64", True)
     assert lock["t"] == 0.01 and lock["steps"] == seq["steps"] and len(lock["snapshots"]) == 3
 
 

@@ -408,22 +408,28 @@ def run_lockstep(jobs, *, progress: bool = True, batch: int | None = None, shard
     results: list = [None] * len(jobs)
     segs = {}
     groups: dict = {}
+    precision = None
     for i, job in enumerate(jobs):
         try:  # a job that cannot start does not stop the others
+            mine = (job.cfg if job.cfg is not None else _stored_config(None, job.out_dir)[0]).run.precision
+            precision = precision or mine
+            if mine != precision:  # refused before anything of it is written
+                raise RunError(f"{job.out_dir}: run.precision = {mine!r} differs from the batch's first run's "
+                               f"({precision!r}; the runs of one call share a precision)")
             seg = _open(job)
-            if segs and seg.cfg.run.precision != next(iter(segs.values())).cfg.run.precision:
-                raise RunError(f"{job.out_dir}: run.precision = {seg.cfg.run.precision!r} differs from the batch's "
-                               f"first run's (the runs of one call share a precision)")
             groups.setdefault(lockstep_key(seg), []).append(i)
             segs[i] = seg
         except Exception as exc:
             results[i] = exc
-    if segs:  # each start set the precision: back to the batch's
-        jax.config.update("jax_enable_x64", next(iter(segs.values())).cfg.run.precision == "float64")
     for members in groups.values():
         for a in range(0, len(members), batch or len(members)):
-            _run_batch(jobs, segs, members[a:a + (batch or len(members))], results, progress, sharding,
-                       simulate_lockstep)
+            chunk = members[a:a + (batch or len(members))]
+            try:
+                _run_batch(jobs, segs, chunk, results, progress, sharding, simulate_lockstep)
+            except Exception as exc:  # before or after the batch's own guard: its runs without a result
+                for i in chunk:
+                    if results[i] is None:
+                        results[i] = exc
     return results
 
 
@@ -478,8 +484,8 @@ def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockst
         with log_to(os.path.join(segs[i].out_dir, "run.log"), echo=False):
             results[i] = segs[i].finish()
         # an equal share of the batch's wall time so far, its start included
-        results[i].update(wall_s=(opened + time.perf_counter() - wall0) / len(members),
-                          lockstep={"members": len(members), "wall_s": opened + time.perf_counter() - wall0})
+        so_far = opened + time.perf_counter() - wall0
+        results[i].update(wall_s=so_far / len(members), lockstep={"members": len(members), "wall_s": so_far})
 
     running = []
     for i in members:

@@ -36,8 +36,8 @@ masked and, as they end, left out of the re-stacked batch), the member axis shar
 process's devices; then each member's handoff, N-body phase and analysis run one after the other.
 A member of a batch leaves the directory it would leave alone, with the capacities covering the
 batch's; its states equal its own run's to round-off (tests/test_sweep.py) unless the shared
-capacities grow mid-segment (``runner.run_lockstep``), and a member's ``wall_s`` is its share of
-the batch's wall time plus its own later phases.  Several processes
+capacities grow mid-segment (``runner.run_lockstep``), and a member's ``wall_s`` is an equal share of
+the batch's wall time up to its end plus its own later phases.  Several processes
 (``jax.distributed``, one per host or GPU) split the members by ``jax.process_index()`` (member k
 runs on process k mod P) and meet at a barrier before process 0 writes the tables; the directory
 must be on a file system every process sees.
@@ -486,8 +486,6 @@ def _run_members(text: str, members: list[Member], out_dir: str, phase: str, dia
     """Run the members (one: on its own; several: their fragmentation phases in one lockstep batch,
     ``runner.run_lockstep``, then each one's handoff, N-body phase and analysis); returns each
     member's row, or the exception that stopped it."""
-    from jaxsph.post import analysis
-
     ready, rows = [], []
     for m in members:
         try:
@@ -502,27 +500,33 @@ def _run_members(text: str, members: list[Member], out_dir: str, phase: str, dia
         for (k, _), res in zip(jobs, done):
             fragmentation[k] = res
     for m, r, frag in zip(members, ready, fragmentation):
-        if isinstance(r, Exception) or isinstance(frag, Exception):
-            rows.append(r if isinstance(r, Exception) else frag)
-            continue
-        mdir, mtext, cfg, again = r
-        wall = time.perf_counter()
-        try:
-            if phase == "all":
-                pipeline.impact(cfg, mtext, mdir, progress=progress, resume=again, fragmentation=frag)
-            else:
-                if frag is None:
-                    runner.run(cfg, mtext, mdir, progress=progress, resume=again)
-                analysis.analyze_run(mdir, **_model.post_inputs(cfg))
-            r_p = projectile_body(tomllib.loads(mtext)).get("radius", float("nan"))
-            share = 0.0 if frag is None else frag["wall_s"]  # its share of the batch's fragmentation phases
-            row = member_row(m, mdir, phase, diameters, share + time.perf_counter() - wall, r_p)
-            io.write_json(_member_file(out_dir, m), row)
-        except Exception as exc:
-            row = exc
-        rows.append(row)
+        rows.append(r if isinstance(r, Exception) else frag if isinstance(frag, Exception)
+                    else _finish_member(m, r, frag, out_dir, phase, diameters, progress))
         _release_if_crowded(logger.info)  # between members' N-body phases too, not only between batches
     return rows
+
+
+def _finish_member(m: Member, ready: tuple, frag, out_dir: str, phase: str, diameters, progress: bool):
+    """The member's phases after (or, without ``frag``, with) its fragmentation phase, and its row
+    (member.json); the exception that stopped it instead of a row."""
+    from jaxsph.post import analysis
+
+    mdir, mtext, cfg, again = ready
+    wall = time.perf_counter()
+    try:
+        if phase == "all":
+            pipeline.impact(cfg, mtext, mdir, progress=progress, resume=again, fragmentation=frag)
+        else:
+            if frag is None:
+                runner.run(cfg, mtext, mdir, progress=progress, resume=again)
+            analysis.analyze_run(mdir, **_model.post_inputs(cfg))
+        r_p = projectile_body(tomllib.loads(mtext)).get("radius", float("nan"))
+        share = 0.0 if frag is None else frag["wall_s"]  # its share of the batch's fragmentation phases
+        row = member_row(m, mdir, phase, diameters, share + time.perf_counter() - wall, r_p)
+        io.write_json(_member_file(out_dir, m), row)
+        return row
+    except Exception as exc:
+        return exc
 
 
 def _member_sharding():

@@ -447,10 +447,10 @@ def run(model: NBody, s: sp.Spheres, t_end: float, *, t_start: float = 0.0, outp
                             f"t = {float(c.t):.4g} s after {grows} doublings of the capacity: the bodies overlap "
                             f"in bulk (check the handoff's radii, reaccumulation.capacity)")
 
+    # the stops as the clock's precision holds them (float32 may round one down: a float64 test would
+    # call the segment again forever), once each
+    stops = sorted({float(jnp.asarray(t, c.t.dtype)) for t in stops})
     for t_stop in stops:
-        # the stop as the clock's precision holds it (float32 may round it down: a float64 test would
-        # call the segment again forever)
-        t_stop = float(jnp.asarray(t_stop, c.t.dtype))
         while float(c.t) < t_stop and bool(jnp.any(c.s.active)):
             # traced arguments: a new output time or check length must not recompile
             c_try, model, _ = grow_until_fits(

@@ -18,6 +18,7 @@ whole batch, and a member that fails reported while the others go on.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Callable, Iterable, Sequence
 
@@ -110,7 +111,8 @@ def simulate(model: Model, stepper: Stepper, state: ParticleState, t_end: float,
         t_next = jnp.asarray(t_out, dtype)
         # against the end as the state's precision holds it: in float32 the loop stops at float32(t_out),
         # which may lie below t_out (0.005, 0.01), and a float64 test would call it again forever
-        while float(t) < float(t_next):
+        t_stop = float(t_next)
+        while float(t) < t_stop:
             (state, nlist, carry, st), (spec, *_), grows = grow_until_fits(
                 run, (spec, nlist, state, carry, t, step), fits=lambda r: int(r[3].code) != OVERFLOW,
                 grow=reallocate, limit=max_reallocs - reallocs, fail=overflowed)
@@ -164,19 +166,28 @@ def _covering_lists(model: Model, spec: CellListSpec, state: ParticleState, memb
                     limit: int = 10):
     """(spec, lists) of the batched ``state`` that fit every one of the ``members`` (indices): ``spec``
     where it does, else grown to the covering of ``spec`` and the capacities allocated for each member
-    that overflowed, and checked again (on the covering grid a member's ranges can be longer than on
-    its own), at most ``limit`` times."""
+    that overflowed, with the candidate ranges and counts measured again on the covering grid (there
+    a member's ranges can be longer than on its own), and checked again, at most ``limit`` times."""
     for _ in range(limit):
         nlist = _build_all(spec, model.space, state)
         over = [k for k in members if bool(nlist.overflow[k])]
         if not over:
             return spec, nlist
-        grown = [neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin,
-                                    batch_size=model.batch_size, minimum=spec)[0]
-                 for s in (_member(state, k) for k in over)]
-        spec = neighbors.covering(model.space, [spec, *grown])
+        grown = spec
+        for s in (_member(state, k) for k in over):
+            own = neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin,
+                                     batch_size=model.batch_size, minimum=spec)[0]
+            cov = neighbors.covering(model.space, [grown, own])
+            longest = int(neighbors.longest_range(cov, model.space, s.x, s.h, s.active))
+            most = int(neighbors.max_count(cov, model.space, s.x, s.h, s.active))
+            grown = dataclasses.replace(cov, range_capacity=max(cov.range_capacity, math.ceil(1.25 * longest)),
+                                        max_neighbors=max(cov.max_neighbors, math.ceil(1.25 * most)))
+        if grown == spec:
+            raise SimulationError(f"the batch's neighbour lists overflow in a capacity that re-allocation does not "
+                                  f"grow (members {over} of the padded batch; spec {spec})")
+        spec = grown
     raise SimulationError(f"the batch's shared neighbour capacities still overflow after {limit} re-allocations "
-                          f"(members {over}); last spec {spec}")
+                          f"(members {over} of the padded batch); last spec {spec}")
 
 
 @dataclasses.dataclass
@@ -269,8 +280,9 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
         nonlocal rebuilds
         rebuilds += np.asarray(st.rebuilds)
         note_failures(state, st)  # a member that failed in the same call must not run again
-        over = np.flatnonzero(np.asarray(st.code) == OVERFLOW).tolist()
-        spec, nlist = _covering_lists(model, at[0], state, over, skin)
+        # every member's list is rebuilt with the grown spec, so every one is checked (the finished ones'
+        # lists go into their snapshots)
+        spec, nlist = _covering_lists(model, at[0], state, range(pad), skin)
         t = np.asarray(st.t, np.float64)
         return spec, nlist, state, carry, t, stops(t), np.asarray(st.step, np.int64)
 
