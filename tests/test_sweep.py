@@ -313,9 +313,7 @@ def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itsel
     assert "run b: output t = 0.01 s, step" in log and "run b: done: t = 0.01 s" in log
     assert [r["step"] for r in res[1]["history"]] == [r["step"] for r in alone["history"]]
     # the batch fails in its second round: the run that had already left it keeps its result
-    import jaxsph.sph.simulate as sim
-
-    real, calls = sim.simulate_lockstep, []
+    real, calls = runner.simulate_lockstep, []
 
     def failing(*args, **kw):
         calls.append(1)
@@ -323,7 +321,7 @@ def test_runs_in_lockstep_end_apart_and_a_job_that_cannot_start_stops_only_itsel
             raise RuntimeError("the batch's capacities could not grow (test)")
         return real(*args, **kw)
 
-    monkeypatch.setattr(sim, "simulate_lockstep", failing)
+    monkeypatch.setattr(runner, "simulate_lockstep", failing)
     again = runner.run_lockstep([runner.Job(config.loads(t), t, str(tmp_path / d)) for t, d in
                                  ((short, "a2"), (TINY, "b2"))], progress=False)
     assert again[0]["t"] == 0.005 and "done: t = 0.005 s" in (tmp_path / "a2" / "run.log").read_text()

@@ -57,7 +57,7 @@ from jaxsph.impact.config import Config
 from jaxsph.impact.model import Plan, model_of, plan, scene_of, stabilised_target, stepper_of
 from jaxsph import gravity as _gravity
 from jaxsph.sph import neighbors
-from jaxsph.sph.simulate import simulate
+from jaxsph.sph.simulate import simulate, simulate_lockstep
 from jaxsph.state import ParticleState
 
 DIAGNOSTICS = ("time", "step", "dt", "wall_s", "mass", "px", "py", "pz", "Lx", "Ly", "Lz", "E_kin", "E_int",
@@ -401,8 +401,6 @@ def run_lockstep(jobs, *, progress: bool = True, batch: int | None = None, shard
     dynamics amplify over a long run (BENCHMARKS.md).  Each run's run.log gets its start, outputs,
     and end, the output and end lines prefixed with its ``label``; the batch's progress lines go to the
     caller's log.  A run's ``wall_s`` is an equal share of the batch's wall time."""
-    from jaxsph.sph.simulate import simulate_lockstep
-
     if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
         raise ValueError(f"run_lockstep: batch = {batch!r}: an integer >= 1, or None (all)")
     results: list = [None] * len(jobs)
@@ -425,7 +423,7 @@ def run_lockstep(jobs, *, progress: bool = True, batch: int | None = None, shard
         for a in range(0, len(members), batch or len(members)):
             chunk = members[a:a + (batch or len(members))]
             try:
-                _run_batch(jobs, segs, chunk, results, progress, sharding, simulate_lockstep)
+                _run_batch(jobs, segs, chunk, results, progress, sharding)
             except Exception as exc:  # before or after the batch's own guard: its runs without a result
                 for i in chunk:
                     if results[i] is None:
@@ -463,7 +461,7 @@ def _pad(n: int, devices: int) -> int:
     return -(-size // devices) * devices
 
 
-def _run_batch(jobs, segs, members, results, progress, sharding, simulate_lockstep) -> None:
+def _run_batch(jobs, segs, members, results, progress, sharding) -> None:
     """One lockstep batch of the started runs ``members`` (indices of ``jobs``); fills ``results``."""
     first = segs[members[0]]
     cfg = first.cfg
