@@ -73,11 +73,12 @@ def test_bound_mass_incremental_potential_matches_a_fresh_sum():
 
 
 def test_the_tree_potential_and_bound_mass_agree_with_the_direct_sum():
-    """The tree path of large clumps (theta = 0.5, quadrupoles): the members' potential at members and
-    non-members within the tree's measured accuracy (BENCHMARKS.md: at theta = 0.5 the acceleration's
-    RMS and worst relative errors are 1.6e-3 and 5.3e-3; the potential, one order higher in the
-    opening ratio, is held to the same bounds), and the same bound set on a clump that grows and
-    sheds members."""
+    """The tree path of large clumps (the default theta = 0.4, quadrupoles): the members' potential at
+    members and non-members within the tree's measured accuracy (BENCHMARKS.md: on a uniform sphere
+    of 1e4 the acceleration's RMS and worst errors are 1.1e-3 and 3.6e-3 of the RMS force at
+    theta = 0.4, 1.6e-3 and 5.3e-3 on the first tree at 0.5; the potential, one order higher in the
+    opening ratio, is held to the first tree's bounds; it measures 1.1e-4 and 4.7e-4 here), and the
+    same bound set on a clump that grows and sheds members."""
     rng = np.random.default_rng(4)
     x = rng.normal(0, 100.0, (3000, 3))
     m = rng.uniform(0.5, 1.5, 3000) * 1e12

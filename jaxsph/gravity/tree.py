@@ -1,17 +1,20 @@
 """A Barnes-Hut tree for the N-body phase: gravity and collision search.
 
-Structure.  Particles are sorted along a Morton (Z-order) curve and cut into
-``2**L`` buckets of ``bucket`` consecutive slots (zero-mass padding at the
-end).  Node ``(l, k)`` of a perfect binary tree over the buckets holds
-buckets ``k 2**(L-l) .. (k+1) 2**(L-l) - 1``; the Morton order keeps them
-spatially compact.  Every shape is static -- no data-dependent cell counts,
-so the build and the walks are jittable and ``vmap``-able (forward-mode
-differentiable too; reverse mode does not pass the walk's ``while_loop``,
-use the direct sum where a gradient is needed) -- and it is a bounding-volume
-hierarchy: each
-node stores the mass, centre of mass c, second moment
-Q = sum m (x - c)(x - c)^T and the radius b_max of the sphere about c that
-holds its mass-carrying members, so a poorly shaped node (a Morton jump) is
+Structure.  A balanced k-d tree: the particle slots (``2**L`` buckets of
+``bucket`` slots, zero-mass padding included) are split in halves along the
+widest axis of each node's mass-carrying members, level by level down to the
+buckets, so node ``(l, k)`` of a perfect binary tree holds buckets
+``k 2**(L-l) .. (k+1) 2**(L-l) - 1`` and is a compact box of the particles.
+(A Morton order cut into equal buckets, the first version, made buckets that
+straddle a jump of the curve: on a uniform sphere of 3e4 particles the
+largest bucket spanned 1.2 body radii, and the walks opened 4x more nodes;
+BENCHMARKS.md, 2026-12-21.)  Every shape is static -- no data-dependent cell
+counts, so the build and the walks are jittable and ``vmap``-able
+(forward-mode differentiable too; reverse mode does not pass the walk's
+``while_loop``, use the direct sum where a gradient is needed) -- and it is a
+bounding-volume hierarchy: each node stores the mass, centre of mass c,
+second moment Q = sum m (x - c)(x - c)^T and the radius b_max of the sphere
+about c that holds its mass-carrying members, so a poorly shaped node is
 only slower, never wrong.
 
 Gravity.  A receiver at y takes a node's multipole (monopole + quadrupole)
@@ -25,7 +28,7 @@ truncation); otherwise the node is opened, and a bucket that must be opened
 is summed directly with the softened pair law of :mod:`jaxsph.gravity.direct`.
 The walk is stackless (after a node, climb past the right children, step to
 the sibling), one node per iteration of a ``while_loop`` vmapped over a
-chunk of receivers in Morton order (neighbouring receivers open similar
+chunk of receivers in tree order (neighbouring receivers open similar
 nodes).  Cost O(N log N) for a fixed theta; error against the direct sum in
 ``tests/test_nbody.py`` and BENCHMARKS.md.
 
@@ -39,6 +42,8 @@ can touch within the step is returned (fixed capacity, overflow reported).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -46,8 +51,6 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxsph.constants import G_SI
 from jaxsph.gravity.direct import _pair
-
-MORTON_BITS = 10  # per axis: int32 keys; the order only affects speed, never the result
 
 # Receivers that walk together (one vmapped while_loop), by backend.  The CPU figure is measured
 # (BENCHMARKS.md, 2026-12-21: 1 024 beat every other chunk tried, 256 to 20 480, for gravity and
@@ -63,25 +66,50 @@ def default_chunk() -> int:
     return WALK_CHUNK.get(jax.default_backend(), WALK_CHUNK["cpu"])
 
 
-def _spread(q):
-    q = q & 0x3FF
-    q = (q | (q << 16)) & 0x030000FF
-    q = (q | (q << 8)) & 0x0300F00F
-    q = (q | (q << 4)) & 0x030C30C3
-    return (q | (q << 2)) & 0x09249249
+# jitted: called eagerly (the N-body driver's host-side checks), its ~15 operations per level would
+# each compile for every slot count
+@functools.partial(jax.jit, static_argnames=("levels", "bucket"))
+def kd_order(x: Float[Array, "n 3"], active: Bool[Array, " n"], levels: int, bucket: int) -> Int[Array, " p"]:
+    """Slot -> particle index (n for padding) of a balanced k-d tree of ``2**levels`` buckets.
 
+    At each level every node's slots are sorted along the widest extent of its active members
+    and the halves become its children; inactive particles and padding sort last, so they
+    never widen a node.  The last split makes the buckets (the order inside a bucket only sets
+    the order of its direct sum).
 
-def morton_order(x: Float[Array, "n 3"], active: Bool[Array, " n"]) -> Int[Array, " n"]:
-    """Indices sorting the active particles along a Z-order curve (inactive last)."""
+    Each sort is of one integer key per slot, the coordinate quantised to the node's extent in
+    the high bits and the particle index in the low ones (XLA:CPU sorts one int64 operand ~6x
+    faster than a float key with an index payload): ties, and coordinates within one quantum,
+    go by index, so the order is deterministic.  The quantum is 2^-b of the node's extent, b =
+    62 - bits(n) with 64-bit integers (>= 38), 30 - bits(n) without them (float32 runs: 13 at
+    1e5 particles); any order is correct, a coarser one only splits less evenly.
+    """
+    n = x.shape[0]
+    p = 2**levels * bucket
+    kt = jax.dtypes.canonicalize_dtype(jnp.int64)
+    idx_bits = max(1, n.bit_length())
+    coord_bits = jnp.iinfo(kt).bits - 2 - idx_bits
+    if coord_bits < 4:
+        raise ValueError(f"the tree's sort key has {coord_bits} coordinate bits for {n} particles; "
+                         "enable 64-bit integers (jax_enable_x64)")
+    top = 2**coord_bits - 1
     big = jnp.finfo(x.dtype).max
-    lo = jnp.min(jnp.where(active[:, None], x, big), axis=0)
-    hi = jnp.max(jnp.where(active[:, None], x, -big), axis=0)
-    size = jnp.maximum(jnp.max(hi - lo), jnp.finfo(x.dtype).tiny)
-    scale = (2**MORTON_BITS - 1) / size
-    q = jnp.clip(jnp.floor((x - lo) * scale), 0, 2**MORTON_BITS - 1).astype(jnp.int32)
-    key = _spread(q[:, 0]) | (_spread(q[:, 1]) << 1) | (_spread(q[:, 2]) << 2)
-    key = jnp.where(active, key, jnp.iinfo(jnp.int32).max)
-    return jnp.argsort(key, stable=True).astype(jnp.int32)
+    order = jnp.concatenate([jnp.arange(n, dtype=jnp.int32), jnp.full((p - n,), n, jnp.int32)])
+    xa = jnp.concatenate([x, jnp.zeros((1, 3), x.dtype)])
+    live = jnp.concatenate([active, jnp.zeros(1, bool)])
+    for level in range(levels):
+        rows = order.reshape(2**level, -1)
+        xs, ok = xa[rows], live[rows]
+        lo = jnp.min(jnp.where(ok[..., None], xs, big), 1)
+        hi = jnp.max(jnp.where(ok[..., None], xs, -big), 1)
+        axis = jnp.argmax(hi - lo, -1)[:, None]
+        c = jnp.take_along_axis(xs, axis[..., None], 2)[..., 0]
+        c0 = jnp.take_along_axis(lo, axis, 1)
+        span = jnp.maximum(jnp.take_along_axis(hi, axis, 1) - c0, jnp.finfo(x.dtype).tiny)
+        q = jnp.clip(jnp.floor((c - c0) / span * top), 0, top).astype(kt)
+        key = (jnp.where(ok, q, top + 1) << idx_bits) | rows.astype(kt)
+        order = (jnp.sort(key, axis=1) & (2**idx_bits - 1)).astype(jnp.int32).reshape(-1)
+    return order
 
 
 def _sym6(s, w):
@@ -137,15 +165,18 @@ def levels_for(n: int, bucket: int) -> int:
     return max(0, (max(1, -(-n // bucket)) - 1).bit_length())
 
 
+@functools.partial(jax.jit, static_argnames=("bucket",))
 def build(x: Float[Array, "n 3"], m: Float[Array, " n"], eps: Float[Array, " n"], active: Bool[Array, " n"],
-          bucket: int = 8) -> Tree:
-    """Sort the particles and accumulate the node moments bottom-up (jittable)."""
+          bucket: int = 8, order: Int[Array, " p"] | None = None) -> Tree:
+    """Sort the particles and accumulate the node moments bottom-up (jittable).
+
+    ``order``: a :func:`kd_order` of the same slots computed earlier (the N-body phase reuses one
+    for a few steps).  Any permutation gives the right moments, so an old order only makes the
+    nodes looser, the walks slower, never the result wrong."""
     n = x.shape[0]
     L = levels_for(n, bucket)
     nb = 2**L
-    p = nb * bucket
-    order = morton_order(x, active)
-    order = jnp.concatenate([order, jnp.full((p - n,), n, jnp.int32)])
+    order = kd_order(x, active, L, bucket) if order is None else order
     # padding sits on the last real particle with zero mass: it never widens a node
     src = jnp.minimum(order, n - 1)
     xs = x[src]
@@ -213,7 +244,8 @@ def walk(tree: Tree, visit_node, visit_slot, carry):
 
 
 def _over_receivers(tree: Tree, fn, n: int, chunk: int):
-    """``fn(slot)`` for the n particle slots in Morton-order chunks; results in particle order."""
+    """``fn(slot)`` for the n particle slots (the first n: :func:`kd_order` sorts padding last) in chunks of
+    consecutive slots; results in particle order."""
     chunk = min(chunk, n)
     m_pad = -(-n // chunk) * chunk
     slots = jnp.minimum(jnp.arange(m_pad, dtype=jnp.int32), n - 1).reshape(-1, chunk)
@@ -234,12 +266,15 @@ class TreeGravity(eqx.Module):
 
     G: float = G_SI
     softening: float = 1.0
-    theta: float = 0.5
+    # 0.4 on the k-d tree errs less than 0.5 did on the first version's Morton buckets (RMS force
+    # 1.1e-3 against 1.6e-3 on a uniform sphere of 1e4; BENCHMARKS.md 2026-12-21): the k-d tree's
+    # tighter nodes are accepted nearer, so one theta means a larger error than it did there
+    theta: float = 0.4
     bucket: int = eqx.field(static=True, default=8)
     chunk: int = eqx.field(static=True, default_factory=default_chunk)  # WALK_CHUNK
 
-    def tree(self, x, m, h, active) -> Tree:
-        return build(x, m, self.softening * h, active, self.bucket)
+    def tree(self, x, m, h, active, order=None) -> Tree:
+        return build(x, m, self.softening * h, active, self.bucket, order)
 
     def field(self, x: Float[Array, "n 3"], m: Float[Array, " n"], h: Float[Array, " n"],
               active: Bool[Array, " n"], receivers: Bool[Array, " n"] | None = None

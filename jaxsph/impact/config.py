@@ -159,7 +159,7 @@ REACCUMULATION = {
     "accel_factor": Key(0.2, "", "dt <= f sqrt(r/|a|) (OpenSPH's acceleration criterion)", positive, NUM),
     "gravity": Key("tree", "", "\"tree\" (Barnes-Hut, quadrupoles) or \"direct\" (exact sum)",
                    choice("tree", "direct")),
-    "theta": Key(0.5, "", "tree opening angle (smaller: more accurate, slower)", positive, NUM),
+    "theta": Key(0.4, "", "tree opening angle (smaller: more accurate, slower)", positive, NUM),
     "collisions": Key("merge", "", "\"merge\" (perfect merging, pkdgrav as in the seed) or \"merge_or_bounce\"",
                       choice("merge", "merge_or_bounce")),
     "merge_speed": Key(0.5, "v_esc", "merge_or_bounce (and overlaps): merge below this fraction of the mutual "

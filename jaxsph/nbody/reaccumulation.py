@@ -100,9 +100,36 @@ class Carry(eqx.Module):
     dt: jax.Array        # last step
 
 
-def field(model: NBody, s: sp.Spheres):
-    """Acceleration [m/s^2] and potential [J/kg] at the active bodies (zero elsewhere)."""
-    a, p = model.gravity.field(s.x, s.m, s.r, s.active)
+# Steps between two k-d orderings of the trees inside a segment.  An ordering costs about a late
+# step's walks (11-14 ms at 23 000 slots), and an old one stays correct, only looser (tr.build), so
+# it is reused; BENCHMARKS.md (2026-12-21, "A k-d tree for the N-body phase") compares 1 and 8.
+REORDER_STEPS = 8
+
+
+class Orders(eqx.Module):
+    """The k-d orders (:func:`tree.kd_order`) of the active bodies and of the aside bodies."""
+
+    active: jax.Array
+    aside: jax.Array
+
+
+def orders(s: sp.Spheres) -> Orders:
+    L = tr.levels_for(s.n, 8)
+    act = tr.kd_order(s.x, s.active, L, 8)
+    escaping = s.alive & s.aside
+    # the aside population's order only while some body is aside
+    aside = jax.lax.cond(jnp.any(escaping), lambda: tr.kd_order(s.x, escaping, L, 8), lambda: act)
+    return Orders(active=act, aside=aside)
+
+
+def field(model: NBody, s: sp.Spheres, order=None):
+    """Acceleration [m/s^2] and potential [J/kg] at the active bodies (zero elsewhere); ``order``:
+    the tree's slot order to reuse (tree gravity only; None: a fresh one)."""
+    g = model.gravity
+    if order is not None and isinstance(g, tr.TreeGravity):
+        a, p = g.field_from(g.tree(s.x, s.m, s.r, s.active, order), s.n)
+    else:
+        a, p = g.field(s.x, s.m, s.r, s.active)
     act = s.active
     return jnp.where(act[:, None], a, 0.0), jnp.where(act, p, 0.0)
 
@@ -123,8 +150,9 @@ def init(model: NBody, s: sp.Spheres, t: float = 0.0) -> Carry:
                  dissipated_aside=zero, merges=z, bounces=z, pending=z, overflow=jnp.array(False), dt=zero)
 
 
-def step(model: NBody, c: Carry, t_end) -> Carry:
+def step(model: NBody, c: Carry, t_end, order: Orders | None = None) -> Carry:
     s = c.s
+    order = orders(s) if order is None else order
     act = s.active[:, None]
     # equal steps that land exactly on t_end (no sliver of a step before an output)
     left = t_end - c.t
@@ -132,8 +160,8 @@ def step(model: NBody, c: Carry, t_end) -> Carry:
     dt0 = left / n_left
     # two collision populations, each with its own tree: the active bodies, and the bodies set
     # aside (they collide among themselves only).  One tree over both would span the escapers'
-    # whole diverging flow, and its Z-order (MORTON_BITS per axis) would blur the clump.
-    t_tree = tr.build(s.x, s.m, s.r, s.active, bucket=8)
+    # whole diverging flow, and every walk would have to prune the other population's nodes.
+    t_tree = tr.build(s.x, s.m, s.r, s.active, bucket=8, order=order.active)
     escaping = s.alive & s.aside
     any_aside = jnp.any(escaping)
 
@@ -144,7 +172,7 @@ def step(model: NBody, c: Carry, t_end) -> Carry:
 
         def aside_candidates(_):
             # built only while some body is aside (the cond skips it otherwise)
-            a_tree = tr.build(s.x, s.m, s.r, escaping, bucket=8)
+            a_tree = tr.build(s.x, s.m, s.r, escaping, bucket=8, order=order.aside)
             mo_a = tr.motion(a_tree, v_half, s.r)
             return tr.contact_candidates(a_tree, mo_a, dt, model.capacity)
 
@@ -168,7 +196,7 @@ def step(model: NBody, c: Carry, t_end) -> Carry:
 
     def advance(_):
         s2, out = col.drift(dataclasses.replace(s, v=v_half), idx, dt, model.rules, c.acc)
-        acc, pot = field(model, s2)
+        acc, pot = field(model, s2, order.active)
         v = jnp.where(s2.active[:, None], s2.v + 0.5 * dt * acc, s2.v)
         s2 = dataclasses.replace(s2, v=v)
         landed = (dt == dt0) & (n_left == 1.0)
@@ -187,10 +215,18 @@ def segment(model: NBody, c: Carry, t_end, max_steps) -> Carry:
     """Steps until t_end (or max_steps steps, or a capacity overflow)."""
     start = c.step
 
-    def cond(c):
+    def cond(a):
+        c = a[0]
         return (c.t < t_end) & ~c.overflow & (c.step - start < max_steps) & jnp.any(c.s.active)
 
-    return jax.lax.while_loop(cond, lambda c: step(model, c, t_end), c)
+    def body(a):
+        c, o = a
+        o = jax.lax.cond((c.step - start) % REORDER_STEPS == 0, lambda: orders(c.s), lambda: o)
+        return step(model, c, t_end, o), o
+
+    # the first iteration orders afresh: the placeholder is never used
+    blank = jnp.zeros(2 ** tr.levels_for(c.s.n, 8) * 8, jnp.int32)
+    return jax.lax.while_loop(cond, body, (c, Orders(active=blank, aside=blank)))[0]
 
 
 def energy(c: Carry) -> dict:
