@@ -221,12 +221,11 @@ def segment(model: NBody, c: Carry, t_end, max_steps) -> Carry:
 
     def body(a):
         c, o = a
-        o = jax.lax.cond((c.step - start) % REORDER_STEPS == 0, lambda: orders(c.s), lambda: o)
+        due = (c.step > start) & ((c.step - start) % REORDER_STEPS == 0)
+        o = jax.lax.cond(due, lambda: orders(c.s), lambda: o)
         return step(model, c, t_end, o), o
 
-    # the first iteration orders afresh: the placeholder is never used
-    blank = jnp.zeros(2 ** tr.levels_for(c.s.n, 8) * 8, jnp.int32)
-    return jax.lax.while_loop(cond, body, (c, Orders(active=blank, aside=blank)))[0]
+    return jax.lax.while_loop(cond, body, (c, orders(c.s)))[0]
 
 
 def energy(c: Carry) -> dict:
