@@ -57,6 +57,7 @@ def test_preset_text_is_complete_and_round_trips():
      r"physics\.strain_average_passes = -1: must be an integer >= 0"),
     (SMALL.replace("[physics]\n", "[physics]\nstrain_average_passes = 1.5\n"), r"physics\.strain_average_passes = 1\.5"),
     (SMALL.replace('[run]\n', '[run]\noutput_times = [1.0]\n'), r"run\.output_times = \[1\.0\]: outside the run"),
+    (SMALL.replace("[physics]\n", "[physics]\ndamage_floor = 0.0\n"), r"physics\.damage_floor = 0\.0: must be"),
     (SMALL + '[materials.basalt]\nstrength = { hardness = 3 }\n', r"materials\.basalt\.strength\.hardness"),
     (SMALL.replace("[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n",
                    "[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n"
@@ -66,6 +67,13 @@ def test_bad_config_names_the_key(text, match, tmp_path):
     with pytest.raises(config.ConfigError, match=match):
         cfg = config.loads(text)
         impact_model.plan(cfg, text)
+
+
+def test_damage_floor_reaches_the_time_step():
+    # d_min = 0 would let the first particle whose cracks start (d = 0, dd/dt > 0) stop the run at dt = 0
+    cfg = config.loads(SMALL.replace("damage_limit = 0.0", "damage_limit = 0.7\ndamage_floor = 0.1"))
+    model = impact_model.model_of(cfg, impact_model.materials_of(cfg), 1.0)
+    assert (model.timestep.damage, model.timestep.damage_min) == (0.7, 0.1)
 
 
 def test_cli_errors_before_compute(tmp_path, capsys):

@@ -81,7 +81,8 @@ def model_of(cfg: Config, materials: MaterialSet, h0_max: float) -> Solid:
         # the other conventions bring their own viscosity, smoothing and time-step constants
         kw.update(viscosity=MonaghanViscosity(alpha=ph.av_alpha, beta=ph.av_beta), smoothing=ph.smoothing,
                   timestep=TimeStepCriteria(courant=ph.courant, acceleration=lim(ph.acceleration_limit),
-                                            damage=lim(ph.damage_limit), stress=lim(ph.stress_limit)))
+                                            damage=lim(ph.damage_limit),
+                                            damage_min=float(ph.damage_floor), stress=lim(ph.stress_limit)))
     model = Solid.compatible(ph.conventions, materials, **kw)
     if model.fracture is not None:
         growth = {"rate": ph.damage_rate}
