@@ -42,6 +42,7 @@ def main() -> None:
     from jaxsph.impact import model as impact_model
     from jaxsph.sph import neighbors
     from jaxsph.sph.engine import Adaptive, Lockstep
+    from jaxsph.sph.simulate import stack_members
 
     dtype = np.float64 if args.precision == "float64" else np.float32
     B = args.members
@@ -65,16 +66,13 @@ def main() -> None:
     lists = [neighbors.build(spec, model.space, s.x, s.h, s.active) for s in states]
     carries = [eqx.filter_jit(stepper.init)(model, s, nl) for s, nl in zip(states, lists)]
 
-    def stack(trees):
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
-
     T = jnp.asarray(args.end_time, dtype)
 
     def sequential():
         return [Adaptive(steps=100_000).advance(model, stepper, spec, s, nl, c, 0.0, T, 0)
                 for s, nl, c in zip(states, lists, carries)]
 
-    batched = (stack(states), stack(lists), stack(carries), jnp.zeros(B, dtype), jnp.full(B, T),
+    batched = (stack_members(states), stack_members(lists), stack_members(carries), jnp.zeros(B, dtype), jnp.full(B, T),
                jnp.zeros(B, jnp.int32))
     if args.shard:
         from jax.sharding import NamedSharding, PartitionSpec

@@ -23,7 +23,7 @@ from jaxsph.sph import neighbors
 from jaxsph.sph.engine import OK, OVERFLOW, Adaptive, FixedSteps
 from jaxsph.sph.equations import Hydro, TimeStepCriteria
 from jaxsph.sph.integrate import Leapfrog, PredictorCorrector
-from jaxsph.sph.simulate import simulate
+from jaxsph.sph.simulate import member, simulate, stack_members
 from jaxsph.state import make_state
 from test_integrate import sound_waves as periodic_sound_waves
 
@@ -156,18 +156,6 @@ def test_experiment_starts_from_the_runs_settled_target(tmp_path):
     assert np.max(np.abs(np.asarray(plain.state.rho)[target] - rho_run)) > 1e-6 * rho_run.max()  # it settled
 
 
-def _stack(trees):
-    import jax
-
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
-
-
-def _member(tree, k):
-    import jax
-
-    return jax.tree_util.tree_map(lambda a: a[k], tree)
-
-
 def _impact_members(angles, seeds, particles=200):
     """Initial states of the seed-1km impact at ``particles`` and each (angle, seed), with their shared
     model and stepper."""
@@ -205,23 +193,23 @@ def test_lockstep_members_take_the_steps_they_take_alone():
     t_end = jnp.asarray([0.1, 0.05, 0.1])  # member 1 stops first and idles while the others go on
     alone = [Adaptive(steps=400).advance(model, stepper, spec, s, nl, c, 0.0, te, 0)
              for s, nl, c, te in zip(states, lists, carries, t_end)]
-    state, nlist, carry, status = Lockstep(steps=400).advance(model, stepper, spec, _stack(states), _stack(lists),
-                                                              _stack(carries), jnp.zeros(3), t_end, jnp.zeros(3, int))
+    state, nlist, carry, status = Lockstep(steps=400).advance(model, stepper, spec, stack_members(states), stack_members(lists),
+                                                              stack_members(carries), jnp.zeros(3), t_end, jnp.zeros(3, int))
     steps = [int(a[3].step) for a in alone]
     assert steps[1] < steps[0] and min(steps) > 15
     # the lists were rebuilt and steps rejected, at different steps in different members
     assert min(int(a[3].rebuilds) for a in alone) >= 1 and sum(int(a[3].rejects) for a in alone) >= 3
     for k, (s, nl, c, st) in enumerate(alone):
-        mine = _member(status, k)
+        mine = member(status, k)
         assert int(st.code) == int(mine.code) == OK
         for f in ("step", "rebuilds", "rejects"):
             assert int(getattr(st, f)) == int(getattr(mine, f)), (k, f)
         assert float(mine.t) == float(st.t) == float(t_end[k])
-        got = _member(state, k)
+        got = member(state, k)
         for name in ("x", "v", "rho", "u", "h", "S", "damage"):
             a, b = np.asarray(getattr(s, name)), np.asarray(getattr(got, name))
             assert np.max(np.abs(a - b)) <= 1e-12 * max(1e-300, np.max(np.abs(a))), (k, name)
-        assert np.array_equal(np.asarray(nl.idx), np.asarray(_member(nlist, k).idx)), k
+        assert np.array_equal(np.asarray(nl.idx), np.asarray(member(nlist, k).idx)), k
 
 
 # slow: ~30 s of compilation (two specs of the batch)

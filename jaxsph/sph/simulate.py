@@ -154,11 +154,13 @@ def _build_all(spec: CellListSpec, space, state: ParticleState):
     return jax.vmap(lambda s: neighbors.build(spec, space, s.x, s.h, s.active))(state)
 
 
-def _stack(trees):
+def stack_members(trees):
+    """One batched pytree from equally shaped members (a leading member axis on every leaf)."""
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
-def _member(tree, k: int):
+def member(tree, k: int):
+    """Member ``k`` of a batched pytree (the inverse of ``stack_members``)."""
     return jax.tree_util.tree_map(lambda a: a[k], tree)
 
 
@@ -174,7 +176,7 @@ def _covering_lists(model: Model, spec: CellListSpec, state: ParticleState, memb
         if not over:
             return spec, nlist
         grown = spec
-        for s in (_member(state, k) for k in over):
+        for s in (member(state, k) for k in over):
             own = neighbors.allocate(model.space, s.x, s.h, s.active, skin_fraction=skin,
                                      batch_size=model.batch_size, minimum=spec)[0]
             cov = neighbors.covering(model.space, [grown, own])
@@ -231,7 +233,7 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
         raise ValueError(f"pad_to = {pad_to}: less than the {B} members")
     which = list(range(B)) + [0] * (pad - B)
     dtype = states[0].x.dtype
-    state = _stack([states[k] for k in which])
+    state = stack_members([states[k] for k in which])
     t = np.asarray([t0[k] for k in which], np.float64)
     # the end as the state's precision holds it: the loop stops at float32(t_end), which may lie below t_end
     te = np.asarray([t_end[k] if j < B else t0[k] for j, k in enumerate(which)], dtype).astype(np.float64)
@@ -269,7 +271,7 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
                 msg = f"time step {dts[k]:.3e} s fell below dt_min = {dt_min:.3e} s {at}"
             else:
                 msg = f"stopped with code {int(codes[k])} {at}"
-            errors[k] = SimulationError(msg, _member(state, k), float(t[k]), int(step[k]))
+            errors[k] = SimulationError(msg, member(state, k), float(t[k]), int(step[k]))
 
     def stops(t):
         return np.where([e is None for e in errors], te, t)  # a failed member idles where it stopped
@@ -306,7 +308,7 @@ def simulate_lockstep(model: Model, stepper: Stepper, states: Sequence[ParticleS
             on = (t < te) & np.asarray([e is None for e in errors])
             lag = int(np.argmin(np.where(on, t, np.inf))) if on.any() else 0
             progress(float(t[lag]), int(step[lag]), float(np.asarray(st.dt)[lag]), int(rebuilds[:B].sum()))
-    return LockstepResult(states=[_member(state, k) for k in range(B)], lists=[_member(nlist, k) for k in range(B)],
+    return LockstepResult(states=[member(state, k) for k in range(B)], lists=[member(nlist, k) for k in range(B)],
                           steps=(step - first)[:B].tolist(), rebuilds=rebuilds[:B].tolist(), errors=errors[:B],
                           reallocations=reallocs, spec=spec, wall=time.perf_counter() - wall0)
 
