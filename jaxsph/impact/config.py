@@ -64,8 +64,8 @@ STABILISATION = {
 
 PHYSICS = {
     "conventions": Key("benz_asphaug", "", "solid-body conventions (jaxsph.solids.solid.Solid.compatible); "
-                       "with \"opensph\"/\"miluphcuda\" the keys courant, *_limit, smoothing and av_* below are "
-                       "ignored: that code's preset (or the model default) applies",
+                       "with \"opensph\"/\"miluphcuda\" the keys courant, *_limit, damage_floor, smoothing and "
+                       "av_* below are ignored: that code's preset (or the model default) applies",
                        choice("benz_asphaug", "opensph", "miluphcuda")),
     "gravity": Key("off", "", "self-gravity: \"off\" (negligible for km bodies in this phase), \"direct\" "
                    "(exact softened sum) or \"mesh\" (particle-mesh FFT, for large N)",
