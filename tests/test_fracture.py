@@ -1,6 +1,8 @@
 """Weibull flaws, flaw activation (discrete and smooth), crack growth in a pulled bar,
 and gradients through the smooth relaxation against finite differences."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -222,6 +224,75 @@ def test_flaw_count_maximum_includes_the_predicted_state():
         worst = max(worst, float(jnp.max(carry[1]["n_act"] - st.n_active)))
     assert worst <= 0.0, worst
     assert float(jnp.mean(st.damage**3)) > 0.5  # the bar did break: the check saw growing damage
+
+
+# -- the damage integrated over a step with the flaw count (fracture.integration) ------------------
+@pytest.mark.parametrize("p", [1.0, 1.0 / 3.0])
+def test_mean_flaw_count_is_the_time_average_of_the_count_on_a_linear_strain(p):
+    # against the count sampled at M midpoints of the step: a midpoint sum of a step function errs by
+    # < 1/M per activation, and the weights k^p - (k-1)^p are <= 1 for p <= 1, so |error| < F/M
+    rng = np.random.default_rng(3)
+    n, F, k, m, M = 300, 12, 1e30, 9.0, 4000
+    log_rank = np.sort(rng.uniform(np.log(k) + m * np.log(2e-4), np.log(k) + m * np.log(3e-3), (n, F)), axis=1)
+    count = rng.integers(0, F + 1, n)
+    log_rank[np.arange(F)[None, :] >= count[:, None]] = np.inf
+    e0, e1 = rng.uniform(-1e-3, 3e-3, n), rng.uniform(-1e-3, 3e-3, n)
+    e1[:20] = e0[:20]  # no change over the step: the count at that strain
+    got = np.asarray(fracture.mean_flaw_count(jnp.asarray(e0), jnp.asarray(e1), jnp.asarray(log_rank),
+                                              jnp.asarray(count), k, m, p))
+    t = (np.arange(M) + 0.5) / M
+    eps = e0[:, None] + (e1 - e0)[:, None] * t[None, :]
+    thresholds = np.exp((log_rank - np.log(k)) / m)
+    sampled = np.mean(np.sum(eps[:, :, None] > thresholds[:, None, :], axis=2) ** p, axis=1)
+    assert np.max(np.abs(got - sampled)) < F / M
+    at_e0 = np.asarray(fracture.active_flaws(jnp.asarray(e0[:20]), jnp.asarray(log_rank[:20]), jnp.asarray(count[:20]),
+                                             k, m)) ** p
+    np.testing.assert_allclose(got[:20], at_e0, rtol=1e-12, atol=0)
+    assert np.sum(got > 0) > n // 3  # the strains did cross thresholds
+    # piecewise linear in the thresholds, so it has a gradient in the Weibull parameters; padding
+    # slots must not make it NaN
+    grad = jax.grad(lambda kk, mm: jnp.sum(fracture.mean_flaw_count(jnp.asarray(e0), jnp.asarray(e1),
+                                                                     jnp.asarray(log_rank), jnp.asarray(count),
+                                                                     kk, mm, p)), argnums=(0, 1))(k, m)
+    assert all(np.isfinite(float(g)) for g in grad) and float(grad[1]) != 0.0
+
+
+def _bar_damage(integration, factor, floor, times, edot=3e-3):
+    model, st, _ = bar_setup(edot=edot)
+    model = dataclasses.replace(model, fracture=dataclasses.replace(model.fracture, integration=integration),
+                                timestep=dataclasses.replace(model.timestep, damage=factor, damage_min=floor))
+    rec = {}
+    _, info = simulate(model, make_stepper("predictor_corrector"), st, times[-1], output_times=times, progress=False,
+                       on_output=lambda t, step, s, nl: rec.__setitem__(round(t, 9), np.asarray(s.damage) ** 3))
+    return rec, info["steps"]
+
+
+@pytest.mark.slow  # 104 s beside another job; the default set checks the count's average itself (above)
+def test_activation_integration_follows_the_converged_fracture_history_closer():
+    # The pulled bar (edot = 3e-3: cracks from t ~ 1, mean D 0.17 at 1.5 and 0.61 at 2.0), damage
+    # step rule (0.7, 0.01) against the same run at (0.1, 0.002).  The two integrations converge to
+    # one history at a tight rule (measured at (0.05, 0.002): <|dD|> <= 1e-4); at the default rule
+    # the flaw count followed through the step errs ~4x less than the trapezoid at mid-fracture
+    # (measured against (0.05, 0.002): 0.0006 / 0.0027 against 0.0026 / 0.0104 at t = 1.5 / 2.0,
+    # BENCHMARKS.md): asserted at half, the tight runs' agreement at a tenth of the trapezoid's error.
+    times = [1.5, 2.0]
+    ref, ref_steps = _bar_damage("activation", 0.1, 0.002, times)
+    ref_trap, _ = _bar_damage("trapezoid", 0.1, 0.002, times)
+    act, act_steps = _bar_damage("activation", 0.7, 0.01, times)
+    trap, _ = _bar_damage("trapezoid", 0.7, 0.01, times)
+    err = lambda a, t: float(np.mean(np.abs(a[t] - ref[t])))
+    assert np.mean(ref[2.0]) > 0.3  # the bar is mid-fracture
+    assert ref_steps > 3 * act_steps
+    for t in times:
+        assert err(ref_trap, t) < 0.1 * err(trap, t), t
+        assert err(act, t) < 0.5 * err(trap, t), (t, err(act, t), err(trap, t))
+
+
+def test_activation_integration_needs_the_discrete_flaw_count():
+    with pytest.raises(ValueError, match="fracture.integration = 'activation'"):
+        fracture.GradyKipp(integration="activation", width=0.1)
+    with pytest.raises(ValueError, match="fracture.integration = 'exact'"):
+        fracture.GradyKipp(integration="exact")
 
 
 # -- the nonlocal activation strain (Solid.strain_average_passes) ---------------------------------

@@ -58,6 +58,9 @@ def test_preset_text_is_complete_and_round_trips():
     (SMALL.replace("[physics]\n", "[physics]\nstrain_average_passes = 1.5\n"), r"physics\.strain_average_passes = 1\.5"),
     (SMALL.replace('[run]\n', '[run]\noutput_times = [1.0]\n'), r"run\.output_times = \[1\.0\]: outside the run"),
     (SMALL.replace("[physics]\n", "[physics]\ndamage_floor = 0.0\n"), r"physics\.damage_floor = 0\.0: must be"),
+    (SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"exact\"\n"), r"physics\.damage_integration"),
+    (SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"activation\"\ndamage_rate = \"continuum\"\n"),
+     r"physics\.damage_integration = \"activation\" follows the flaw count"),
     (SMALL + '[materials.basalt]\nstrength = { hardness = 3 }\n', r"materials\.basalt\.strength\.hardness"),
     (SMALL.replace("[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n",
                    "[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n"
@@ -74,6 +77,14 @@ def test_damage_floor_reaches_the_time_step():
     cfg = config.loads(SMALL.replace("damage_limit = 0.0", "damage_limit = 0.7\ndamage_floor = 0.1"))
     model = impact_model.model_of(cfg, impact_model.materials_of(cfg), 1.0)
     assert (model.timestep.damage, model.timestep.damage_min) == (0.7, 0.1)
+
+
+def test_damage_integration_reaches_the_fracture_model():
+    cfg = config.loads(SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"activation\"\n"))
+    model = impact_model.model_of(cfg, impact_model.materials_of(cfg), 1.0)
+    assert model.fracture.integration == "activation"
+    assert impact_model.model_of(config.loads(SMALL), impact_model.materials_of(cfg), 1.0).fracture.integration \
+        == "trapezoid"
 
 
 def test_cli_errors_before_compute(tmp_path, capsys):

@@ -102,6 +102,11 @@ PHYSICS = {
     "flaw_count_exponent": Key(AUTO, "", "p of the \"flaws\" rate: 1 (Benz & Asphaug, miluphcuda), 1/3 (OpenSPH); "
                                "\"auto\" = the conventions' own (1/3 for \"opensph\", else 1)", auto_or_positive,
                                (str, int, float)),
+    "damage_integration": Key("trapezoid", "", "how a predictor-corrector step integrates d = D^(1/3): "
+                              "\"trapezoid\" (the mean of the two ends' rates) or \"activation\" (the flaw "
+                              "count followed through the step on a strain linear in time, exact for the "
+                              "\"flaws\" rate; jaxsph.solids.fracture); every conventions",
+                              choice("trapezoid", "activation")),
     "strain_average_passes": Key(0, "", "flaws activate on the local strain (0, Benz & Asphaug) or on its kernel "
                                  "average applied K times (a nonlocal strain over a radius ~sqrt(K) h; "
                                  "jaxsph.solids.solid, issue 17)",
@@ -337,6 +342,10 @@ def validate(raw: dict) -> Config:
     if cfg["run"]["stabilisation"]["crossings"] > 0 and any(w != 0 for w in spin):
         raise ConfigError(f"run.stabilisation.crossings = {cfg['run']['stabilisation']['crossings']!r}: the damping "
                           f"would stop the spin {spin} rad/s of {target!r}; settle a spinning body without it")
+    ph = cfg["physics"]
+    if ph["damage_integration"] == "activation" and ph["damage_rate"] != "flaws":
+        raise ConfigError(f"physics.damage_integration = \"activation\" follows the flaw count of damage_rate = "
+                          f"\"flaws\"; with physics.damage_rate = {ph['damage_rate']!r} use \"trapezoid\"")
     run = cfg["run"]
     return Config(run=freeze(Run, {k: run[k] for k in RUN}, settle=freeze(Settle, run["settle"]),
                              stabilisation=freeze(Stabilisation, run["stabilisation"])),

@@ -85,7 +85,7 @@ def model_of(cfg: Config, materials: MaterialSet, h0_max: float) -> Solid:
                                             damage_min=float(ph.damage_floor), stress=lim(ph.stress_limit)))
     model = Solid.compatible(ph.conventions, materials, **kw)
     if model.fracture is not None:
-        growth = {"rate": ph.damage_rate}
+        growth = {"rate": ph.damage_rate, "integration": ph.damage_integration}
         if ph.flaw_count_exponent != AUTO:
             growth["count_exponent"] = float(ph.flaw_count_exponent)
         model = dataclasses.replace(model, fracture=dataclasses.replace(model.fracture, **growth),

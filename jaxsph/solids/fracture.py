@@ -32,6 +32,23 @@ the particle's weakest flaw is active.  After every step d is limited to
 d^3 = D <= n_max / n_flaws (n_max the largest count so far, so D never
 decreases) and to [0, 1].
 
+Integration over a step (``integration``).  The predictor-corrector's trapezoid averages
+the rate at the step's two ends.  n_act is a step function of the strain, and with Weibull
+m ~ 9 the flaws of one particle activate in bunches (ranks 1..10 span 29 % in strain), so the
+trapezoid errs by up to half a step's growth per flaw that activates inside the step.
+``integration = "activation"`` instead takes the strain linear over the step, from eps_0 to
+eps_1 (the activation strains the two rate evaluations saw), and integrates the count exactly:
+flaw j is active during the fraction
+
+    f_j = clip((max(eps_0, eps_1) - eps_j) / |eps_1 - eps_0|, 0, 1)
+
+of the step, the active set is always a prefix of the sorted flaws, and
+
+    <n_act^p> = sum_k (k^p - (k - 1)^p) f_k                      (``mean_flaw_count``)
+
+so that  d_1 = d_0 + dt <n_act^p> (c_g/R_s)_mean.  The flaw count then enters d continuously
+(piecewise linearly) in the strain.  Only for the "flaws" rate and the discrete count.
+
 Smooth relaxation (``width``): the step functions [eps_j < eps] are replaced by
 sigmoid((ln eps - ln eps_j) / width), i.e. a relative strain window of about
 +-width around each threshold.  Gradients with respect to k, m, mu, Y then
@@ -175,6 +192,26 @@ def active_flaws(strain: Float[Array, " n"], log_rank: Float[Array, "n F"], coun
     return jnp.where(pos, n, 0.0)
 
 
+def mean_flaw_count(strain0: Float[Array, " n"], strain1: Float[Array, " n"], log_rank: Float[Array, "n F"],
+                    count: Int[Array, " n"], k, m, exponent=1.0) -> Float[Array, " n"]:
+    """The time average of n_act^p over a step in which the strain goes linearly from ``strain0``
+    to ``strain1`` (module docstring, "Integration over a step"); equal to ``active_flaws`` ** p
+    when the two are equal.  The flaws of a particle must be sorted (``weibull_flaws`` deals
+    them so), padding slots (+inf) never activate."""
+    slot = jnp.arange(log_rank.shape[-1]) < count[..., None]
+    # padding (+inf) replaced before the exponential: its cotangent, 0 x inf, would be NaN
+    eps_j = activation_thresholds(jnp.where(slot, log_rank, 0.0), k, m)
+    hi = jnp.maximum(strain0, strain1)[..., None]
+    span = jnp.abs(strain1 - strain0)[..., None]
+    tiny = jnp.finfo(eps_j.dtype).tiny
+    # span = 0: huge or <= 0 before the clip, i.e. the flaw is active at that strain or not (strictly)
+    frac = jnp.clip((hi - eps_j) / jnp.maximum(span, tiny), 0.0, 1.0)
+    frac = jnp.where(slot & (eps_j < hi), frac, 0.0)
+    kk = jnp.arange(1, log_rank.shape[-1] + 1, dtype=eps_j.dtype)
+    weight = kk**exponent - (kk - 1.0) ** exponent
+    return jnp.sum(weight * frac, axis=-1)
+
+
 def reduce_stress(p, S, D, on_deviator=True):
     """Damage-reduced stress sigma = -p~ I + S~ (Benz & Asphaug 1994; the seed):
     p~ = p for p >= 0, (1 - D) p in tension; S~ = (1 - D) S (``on_deviator``,
@@ -196,16 +233,24 @@ def local_strain(sigma, D, E):
 
 class GradyKipp(eqx.Module):
     """Crack-growth rule and its options (module docstring).  ``width``: None for
-    the discrete flaw count, or the relative strain width of the smooth one."""
+    the discrete flaw count, or the relative strain width of the smooth one.
+    ``integration``: how a predictor-corrector step integrates d, "trapezoid" (the
+    two ends' rates) or "activation" (the flaw count followed through the step)."""
 
     rate: Literal["flaws", "continuum"] = eqx.field(static=True, default="flaws")
     growth_factor: float = 0.4
     count_exponent: float = 1.0
     width: float | None = eqx.field(static=True, default=None)
+    integration: Literal["trapezoid", "activation"] = eqx.field(static=True, default="trapezoid")
 
     def __check_init__(self):
         if self.rate not in ("flaws", "continuum"):
             raise ValueError(f"fracture.rate = {self.rate!r}: choose 'flaws' or 'continuum'")
+        if self.integration not in ("trapezoid", "activation"):
+            raise ValueError(f"fracture.integration = {self.integration!r}: choose 'trapezoid' or 'activation'")
+        if self.integration == "activation" and (self.rate != "flaws" or self.width is not None):
+            raise ValueError(f"fracture.integration = 'activation' integrates the discrete flaw count of the "
+                             f"'flaws' rate; got rate = {self.rate!r}, width = {self.width!r}")
         if self.width is not None and not self.width > 0:
             raise ValueError(f"fracture.width = {self.width!r}: must be > 0 (or None for the discrete count)")
         gf = self.growth_factor
@@ -214,6 +259,10 @@ class GradyKipp(eqx.Module):
 
     def crack_speed(self, K, mu, rho, D):
         return self.growth_factor * jnp.sqrt((K + 4.0 / 3.0 * (1.0 - D) * mu) / rho)
+
+    def crack_rate(self, c_g, h):
+        """c_g / R_s [1/s], R_s = 2h the kernel support: dd/dt of one active flaw."""
+        return c_g / (2.0 * h)
 
     def damage_rate(self, n_act, strain, d, c_g, h, k, m):
         """dd/dt (d = D^(1/3)); zero with no active flaw.  It is not zeroed at

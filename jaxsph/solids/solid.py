@@ -357,10 +357,29 @@ class Solid(Hydro):
                 dd = z(jnp.where(state.n_flaws > 0, dd, 0.0))
                 aux["activation_strain"] = strain
                 aux["n_act"] = n_act
+                if self.fracture.integration == "activation":
+                    aux["crack_rate"] = self.fracture.crack_rate(c_g, state.h)
         deriv = Fields(x=jnp.where(act[:, None], state.v, 0.0), v=dv, rho=z(drho), u=z(out["du"]),
                        h=z(self.smoothing_rate(state, divv)), S=dS, damage=dd)
         aux.update({"p": p, "c": c_long, "divv": z(divv)})
         return deriv, aux
+
+    # -- the corrector ---------------------------------------------------------------
+    def refine_corrector(self, corrected: Fields, start: ParticleState, dt, begin: dict, end: dict) -> Fields:
+        """The predictor-corrector's corrected fields, with d integrated over the step by the
+        flaw count followed through it (``fracture.integration = "activation"``, module
+        docstring of :mod:`jaxsph.solids.fracture`): d = d_0 + dt <n_act^p> (c_g/R_s)_mean,
+        from the activation strains and crack rates of the two evaluations (``begin``,
+        ``end``: their aux).  Unchanged otherwise (the trapezoid)."""
+        if self.fracture is None or self.fracture.integration != "activation" or start.damage is None:
+            return corrected
+        prm = self.params(start)
+        n_mean = frac.mean_flaw_count(begin["activation_strain"], end["activation_strain"], start.flaw_log_rank,
+                                      start.n_flaws, prm["weibull_k"], prm["weibull_m"],
+                                      self.fracture.count_exponent)
+        rate = n_mean * 0.5 * (begin["crack_rate"] + end["crack_rate"])
+        grows = start.active & (start.n_flaws > 0)
+        return dataclasses.replace(corrected, damage=jnp.where(grows, start.damage + dt * rate, corrected.damage))
 
     # -- after each step ------------------------------------------------------------
     def constrain(self, state: ParticleState, nlist: NeighborList, previous: ParticleState | None = None

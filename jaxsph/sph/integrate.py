@@ -84,7 +84,10 @@ class PredictorCorrector(_OneEvaluation):
         evaluate a*, q*' = f(y*)
         correct  v = v* + (a* - a) dt/2,  x = x* + (a* - a) dt^2/6,  q = q* + (q*' - q') dt/2
 
-    and a*, q*' are kept for the next step's predictor and time step.  The
+    and a*, q*' are kept for the next step's predictor and time step.  A model
+    may integrate some field better than the trapezoid q* + (q*' - q') dt/2:
+    its optional ``refine_corrector(corrected, start, dt, aux, aux*)`` returns
+    the corrected fields (the solids' damage, ``fracture.integration``).  The
     position correction is the one that makes the step exact when a varies
     linearly over it, a(t) = a + (a* - a) t/dt: integrating twice gives
     x(dt) = x + v dt + a dt^2/2 + (a* - a) dt^2/6 (OpenSPH's corrector,
@@ -102,6 +105,9 @@ class PredictorCorrector(_OneEvaluation):
         pred = pstate.evolved()
         corr = pred.axpy(0.5 * dt, jax.tree_util.tree_map(lambda a, b: a - b, d1, d0))
         corr = dataclasses.replace(corr, x=pred.x + (dt * dt / 6.0) * (d1.v - d0.v))
+        refine = getattr(model, "refine_corrector", None)
+        if refine is not None:
+            corr = refine(corr, state, dt, carry[1], aux1)
         new = _advance(model, state, nlist, corr, stage=pstate)
         return new, (d1, aux1), dt, jnp.array(True)
 

@@ -1,6 +1,7 @@
 """What the engine asks of a model: the :class:`Model` protocol.
 
-The step loop (:mod:`jaxsph.sph.engine`, both its policies) and the steppers of :mod:`jaxsph.sph.integrate` call nothing else, so any pytree with these
+The step loop (:mod:`jaxsph.sph.engine`, both its policies) and the steppers of :mod:`jaxsph.sph.integrate` call nothing else (but the optional
+``refine_corrector`` below), so any pytree with these
 members runs through both: :class:`jaxsph.sph.equations.Hydro` (fluids) and
 :class:`jaxsph.solids.solid.Solid` (elastic-plastic solids with fracture) are the two the package has.
 """
@@ -39,6 +40,10 @@ class Model(Protocol):
 
     def snapshot_fields(self, state: ParticleState, nlist: NeighborList) -> dict:
         """Extra per-particle arrays for a snapshot (pressure, sound speed, ...), by HDF5 dataset name."""
+
+    # Optional, not part of the protocol's check: ``refine_corrector(corrected, start, dt, aux, aux*)``,
+    # the predictor-corrector's corrected fields where the model integrates a field better than the
+    # trapezoid (integrate.PredictorCorrector; the solids' damage).
 
 
 __all__ = ["Model"]
