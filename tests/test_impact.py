@@ -61,6 +61,8 @@ def test_preset_text_is_complete_and_round_trips():
     (SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"exact\"\n"), r"physics\.damage_integration"),
     (SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"activation\"\ndamage_rate = \"continuum\"\n"),
      r"physics\.damage_integration = \"activation\" follows the flaw count"),
+    (SMALL.replace("[physics]\n", "[physics]\ndamage_integration = \"activation\"\n").replace(
+        "[run]\n", "[run]\nintegrator = \"leapfrog\"\n"), r"run\.integrator = 'leapfrog' has none"),
     (SMALL + '[materials.basalt]\nstrength = { hardness = 3 }\n', r"materials\.basalt\.strength\.hardness"),
     (SMALL.replace("[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n",
                    "[[bodies]]\nname = \"target\"\nmaterial = \"basalt\"\nradius = 500.0\nparticles = 300\n"

@@ -346,6 +346,9 @@ def validate(raw: dict) -> Config:
     if ph["damage_integration"] == "activation" and ph["damage_rate"] != "flaws":
         raise ConfigError(f"physics.damage_integration = \"activation\" follows the flaw count of damage_rate = "
                           f"\"flaws\"; with physics.damage_rate = {ph['damage_rate']!r} use \"trapezoid\"")
+    if ph["damage_integration"] == "activation" and cfg["run"]["integrator"] != "predictor_corrector":
+        raise ConfigError(f"physics.damage_integration = \"activation\" refines the predictor-corrector's "
+                          f"corrector; run.integrator = {cfg['run']['integrator']!r} has none (use \"trapezoid\")")
     run = cfg["run"]
     return Config(run=freeze(Run, {k: run[k] for k in RUN}, settle=freeze(Settle, run["settle"]),
                              stabilisation=freeze(Stabilisation, run["stabilisation"])),
