@@ -205,8 +205,7 @@ def mean_flaw_count(strain0: Float[Array, " n"], strain1: Float[Array, " n"], lo
     span = jnp.abs(strain1 - strain0)[..., None]
     tiny = jnp.finfo(eps_j.dtype).tiny
     # span = 0: huge or <= 0 before the clip, i.e. the flaw is active at that strain or not (strictly)
-    frac = jnp.clip((hi - eps_j) / jnp.maximum(span, tiny), 0.0, 1.0)
-    frac = jnp.where(slot & (eps_j < hi), frac, 0.0)
+    frac = jnp.where(slot, jnp.clip((hi - eps_j) / jnp.maximum(span, tiny), 0.0, 1.0), 0.0)
     kk = jnp.arange(1, log_rank.shape[-1] + 1, dtype=eps_j.dtype)
     weight = kk**exponent - (kk - 1.0) ** exponent
     return jnp.sum(weight * frac, axis=-1)
