@@ -83,6 +83,54 @@ def test_eager_gravity_compiles_once_per_shape():
         monitoring.unregister_event_duration_listener(listen)
 
 
+def test_compaction_at_a_new_body_count_compiles_nothing():
+    """The driver's host-side steps (the output spheres, ``compact``'s selection and padding) meet
+    a new body count at every output and compaction, and every member of a sweep has its own.
+    Done with eager JAX ops (boolean indexing, concatenate, ``jnp.asarray`` of a numpy array) they
+    compiled a program per count, ~1.4 MiB each that XLA:CPU keeps: 131-176 programs and
+    300-360 MiB per warm member of a 300-particle sweep.  Three compactions that move out 150, 151
+    and 152 escapers must compile nothing after the first, and move exactly those bodies."""
+    from jax import monitoring
+
+    rng = np.random.default_rng(3)
+    n = 200
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    x = dirs * rng.uniform(1e4, 2e4, n)[:, None]
+    x[:50] = rng.normal(size=(50, 3)) * 100.0  # a clump that stays
+    v = dirs * 10.0  # escapers recede along their own rays: none can touch another
+    model = ra.NBody(gravity=gravity.DirectGravity(), rules=col.CollisionRules(), dt_max=20.0)
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    cases = []
+    for gone in (150, 151, 152):
+        aside = np.zeros(n, bool)
+        aside[n - gone:] = True
+        s = sp.make_spheres(x, v, rng.uniform(1e9, 2e9, n), np.full(n, 1.0), aside=aside)
+        cases.append((s, ra.init(model, sp.pad(s, sp.slots_for(n)))))
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        for k, (s, c) in enumerate(cases):
+            compiles.clear()
+            c2, out = ra.compact(c)
+            s_out = sp.make_spheres(out.x, out.v, out.m, out.r, out.w, aside=out.aside, origin=out.origin)
+            jax.block_until_ready((c2, s_out))
+            if k:
+                assert not compiles, (k, len(compiles))
+            kept = n - (150 + k)
+            assert c2.s.n == sp.slots_for(kept) and int(np.sum(np.asarray(c2.s.alive))) == kept
+            np.testing.assert_array_equal(np.asarray(c2.s.x)[:kept], np.asarray(s.x)[:kept])
+            np.testing.assert_array_equal(np.asarray(c2.acc)[:kept], np.asarray(c.acc)[:kept])
+            np.testing.assert_array_equal(np.asarray(out.origin), np.arange(kept, n))
+            np.testing.assert_array_equal(np.asarray(s_out.m), np.asarray(s.m)[kept:])
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+
+
 def test_tree_buckets_are_compact_boxes_of_the_active_particles():
     """The k-d order: every particle once, padding and inactive particles never inside a bucket
     with mass-carrying ones' extent, and no bucket straddling the body.

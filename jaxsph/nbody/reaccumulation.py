@@ -387,8 +387,8 @@ def compact(c: Carry, fill: float = 0.3, retire: bool = True) -> tuple[Carry, sp
         return c, no
     out = sp.select(s, alive & aside & ~touch)
     slots = sp.slots_for(int(keep.sum()))
-    sub = lambda a: jnp.asarray(np.concatenate([np.asarray(a)[keep], np.zeros((slots - keep.sum(),) + a.shape[1:],
-                                                                              a.dtype)]))
+    sub = lambda a: sp.to_device(np.concatenate([np.asarray(a)[keep],
+                                                 np.zeros((slots - keep.sum(),) + a.shape[1:], a.dtype)]))
     c2 = dataclasses.replace(c, s=sp.pad(sp.select(s, keep), slots), acc=sub(c.acc), pot=sub(c.pot))
     return c2, out
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -83,9 +84,18 @@ def make_spheres(x, v, m, r, w=None, *, alive=None, aside=None, origin=None, dty
             raise ValueError(f"spheres: {name!r} must be > 0 for every live body; body {i} has {a[i]!r} "
                              f"({int(bad.sum())} such bodies)")
     dt = jnp.zeros((), dtype or float).dtype
-    return Spheres(x=jnp.asarray(x, dt), v=jnp.asarray(v, dt), m=jnp.asarray(np.where(alive, m, 0.0), dt),
-                   r=jnp.asarray(np.where(alive, r, 0.0), dt), w=jnp.asarray(w, dt), alive=jnp.asarray(alive),
-                   aside=jnp.asarray(aside & alive), origin=jnp.asarray(origin, jnp.int32))
+    return Spheres(x=to_device(x, dt), v=to_device(v, dt), m=to_device(np.where(alive, m, 0.0), dt),
+                   r=to_device(np.where(alive, r, 0.0), dt), w=to_device(w, dt), alive=to_device(alive),
+                   aside=to_device(aside & alive), origin=to_device(origin, np.int32))
+
+
+def to_device(a, dtype=None) -> Array:
+    """A host array on the device, converted in numpy.  Not ``jnp.asarray``: for a numpy input it
+    compiles a copy program per new shape (JAX 0.10), and XLA:CPU keeps each one, about 1.4 MiB of
+    resident memory apiece (200 shapes: +274 MiB; ``jax.device_put``: +0).  The N-body phase's
+    host-side steps meet a new body count at every output and compaction, and every member of a
+    sweep has its own counts."""
+    return jax.device_put(np.asarray(a, dtype))
 
 
 def radius_from_mass(m, rho):
@@ -111,7 +121,10 @@ def slots_for(n: int) -> int:
 
 def pad(s: Spheres, n: int) -> Spheres:
     """``s`` with empty slots appended up to ``n`` (dead: zero mass and radius, not alive, origin -1),
-    placed on the last body so that no bounding box grows."""
+    placed on the last body so that no bounding box grows.
+
+    Host-side, between compiled segments: the copy is made in numpy, since an eager JAX
+    concatenation compiles a program for every new body count (see :func:`to_device`)."""
     extra = n - s.n
     if extra < 0:
         raise ValueError(f"spheres: cannot pad {s.n} bodies to {n} slots")
@@ -119,17 +132,20 @@ def pad(s: Spheres, n: int) -> Spheres:
         return s
 
     def grow(a, fill):
-        return jnp.concatenate([a, jnp.broadcast_to(jnp.asarray(fill, a.dtype), (extra,) + a.shape[1:])])
+        a = np.asarray(a)
+        return to_device(np.concatenate([a, np.broadcast_to(np.asarray(fill, a.dtype), (extra,) + a.shape[1:])]))
 
-    last = s.x[-1] if s.n else jnp.zeros(3, s.x.dtype)
+    last = np.asarray(s.x)[-1] if s.n else np.zeros(3, s.x.dtype)
     return Spheres(x=grow(s.x, last), v=grow(s.v, 0.0), m=grow(s.m, 0.0), r=grow(s.r, 0.0), w=grow(s.w, 0.0),
                    alive=grow(s.alive, False), aside=grow(s.aside, False), origin=grow(s.origin, -1))
 
 
 def select(s: Spheres, keep) -> Spheres:
-    """The bodies where ``keep`` (host-side compaction between compiled segments)."""
+    """The bodies where ``keep`` (host-side compaction between compiled segments; indexed in numpy,
+    as :func:`pad` copies, so that a new body count compiles nothing)."""
     keep = np.asarray(keep, bool)
-    return dataclasses.replace(s, **{f.name: getattr(s, f.name)[keep] for f in dataclasses.fields(s)})
+    return dataclasses.replace(s, **{f.name: to_device(np.asarray(getattr(s, f.name))[keep])
+                                     for f in dataclasses.fields(s)})
 
 
 def momentum(s: Spheres, mask=None) -> Float[Array, "3"]:
