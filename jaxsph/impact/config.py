@@ -78,9 +78,10 @@ PHYSICS = {
                       None, (bool,)),
     "courant": Key(0.3, "", "Courant number (on h and the longitudinal sound speed + viscosity)", positive, NUM),
     "acceleration_limit": Key(0.25, "", "dt <= f sqrt(h/|a|); 0 = off", nonneg, NUM),
-    "damage_limit": Key(0.7, "", "dt <= f (d + damage_floor)/(dd/dt) (miluphcuda's damage step); 0 = off",
+    "damage_limit": Key(0.35, "", "dt <= f (d + damage_floor)/(dd/dt) (miluphcuda's damage step, whose f is "
+                        "0.7: the seed's settled M_LR needs half of it and half its floor, BENCHMARKS.md); 0 = off",
                         nonneg, NUM),
-    "damage_floor": Key(0.01, "", "d_min of the damage step, in d = D^(1/3): the step of a particle whose "
+    "damage_floor": Key(0.005, "", "d_min of the damage step, in d = D^(1/3): the step of a particle whose "
                         "cracks start to grow is f d_min/(dd/dt) (miluphcuda's damagemin 0.01)", positive, NUM),
     "stress_limit": Key(0.0, "", "dt <= f |S|/|dS/dt| (OpenSPH's stress criterion); 0 = off", nonneg, NUM),
     "smoothing": Key("divergence", "", "h evolution: dh/dt = h/3 div v (\"divergence\"), \"density\" or \"fixed\"",
