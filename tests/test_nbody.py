@@ -83,15 +83,19 @@ def test_eager_gravity_compiles_once_per_shape():
         monitoring.unregister_event_duration_listener(listen)
 
 
-def test_compaction_at_a_new_body_count_compiles_nothing():
+@pytest.mark.parametrize("x64", [True, False])
+def test_compaction_at_a_new_body_count_compiles_nothing(x64):
     """The driver's host-side steps (the output spheres, ``compact``'s selection and padding) meet
     a new body count at every output and compaction, and every member of a sweep has its own.
     Done with eager JAX ops (boolean indexing, concatenate, ``jnp.asarray`` of a numpy array) they
-    compiled a program per count, ~1.4 MiB each that XLA:CPU keeps: 131-176 programs and
-    300-360 MiB per warm member of a 300-particle sweep.  Three compactions that move out 150, 151
-    and 152 escapers must compile nothing after the first, and move exactly those bodies."""
+    compiled a program per count, ~1.4 MiB each that XLA:CPU keeps: 68-176 programs and
+    98-320 MiB per warm member of a 300-particle sweep.  Three compactions that move out 150, 151
+    and 152 escapers must compile nothing after the first, move exactly those bodies and keep the
+    precision's dtype."""
     from jax import monitoring
 
+    jax.config.update("jax_enable_x64", x64)
+    dtype = np.float64 if x64 else np.float32
     rng = np.random.default_rng(3)
     n = 200
     dirs = rng.normal(size=(n, 3))
@@ -123,6 +127,9 @@ def test_compaction_at_a_new_body_count_compiles_nothing():
                 assert not compiles, (k, len(compiles))
             kept = n - (150 + k)
             assert c2.s.n == sp.slots_for(kept) and int(np.sum(np.asarray(c2.s.alive))) == kept
+            assert c2.s.x.dtype == c2.acc.dtype == s_out.m.dtype == dtype and c2.s.origin.dtype == np.int32
+            assert not np.asarray(c2.s.alive)[kept:].any() and (np.asarray(c2.s.origin)[kept:] == -1).all()
+            assert (np.asarray(c2.s.m)[kept:] == 0).all() and (np.asarray(c2.acc)[kept:] == 0).all()
             np.testing.assert_array_equal(np.asarray(c2.s.x)[:kept], np.asarray(s.x)[:kept])
             np.testing.assert_array_equal(np.asarray(c2.acc)[:kept], np.asarray(c.acc)[:kept])
             np.testing.assert_array_equal(np.asarray(out.origin), np.arange(kept, n))

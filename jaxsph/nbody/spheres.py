@@ -144,6 +144,9 @@ def select(s: Spheres, keep) -> Spheres:
     """The bodies where ``keep`` (host-side compaction between compiled segments; indexed in numpy,
     as :func:`pad` copies, so that a new body count compiles nothing)."""
     keep = np.asarray(keep, bool)
+    if not keep.any():  # the driver asks for none at most checks: no copy of the whole state to the host
+        return dataclasses.replace(s, **{f.name: to_device(np.zeros((0,) + a.shape[1:], a.dtype))
+                                         for f in dataclasses.fields(s) for a in (getattr(s, f.name),)})
     return dataclasses.replace(s, **{f.name: to_device(np.asarray(getattr(s, f.name))[keep])
                                      for f in dataclasses.fields(s)})
 
