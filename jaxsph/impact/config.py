@@ -79,7 +79,8 @@ PHYSICS = {
     "courant": Key(0.3, "", "Courant number (on h and the longitudinal sound speed + viscosity)", positive, NUM),
     "acceleration_limit": Key(0.25, "", "dt <= f sqrt(h/|a|); 0 = off", nonneg, NUM),
     "damage_limit": Key(0.35, "", "dt <= f (d + damage_floor)/(dd/dt) (miluphcuda's damage step, whose f is "
-                        "0.7: the seed's settled M_LR needs half of it and half its floor, BENCHMARKS.md); 0 = off",
+                        "0.7; f damage_floor, the onset step, sets the seed's settled M_LR, converged at "
+                        "0.00175 and 8 % low at 0.0035, BENCHMARKS.md); 0 = off",
                         nonneg, NUM),
     "damage_floor": Key(0.005, "", "d_min of the damage step, in d = D^(1/3): the step of a particle whose "
                         "cracks start to grow is f d_min/(dd/dt) (miluphcuda's damagemin 0.01)", positive, NUM),
