@@ -42,7 +42,9 @@
 # %%
 import os
 
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+# two emulated CPU devices for section 4; one reduction order for sections 3 and 4 (see there)
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+                           " --xla_cpu_experimental_ynn_fusion_type=-reduce")
 
 import jax
 
@@ -141,10 +143,11 @@ plt.show()
 #
 # vmap must not change the physics: member 3 (45°) of the batch should equal a single
 # `Experiment.run` at 45°. The batched and the single program may sum some reductions in a
-# different order, a round-off difference of ~1e-16 per operation, which a few hundred steps of
-# damage dynamics amplify, so we compare to a relative tolerance of 1e-6. (With XLA's CPU flag
-# `--xla_cpu_experimental_ynn_fusion_type=-reduce` set before JAX starts, reductions use one
-# order and the two agree to the last bit; the tests do that.)
+# different order, a round-off difference of ~1e-16 per operation, which the damage dynamics
+# amplify: at the damage time step of the default since 2026-12-25 (more, damage-limited steps)
+# it reached 1e-3 in the mean damage by 0.25 s here, against < 1e-6 before. So this notebook sets
+# XLA's CPU flag `--xla_cpu_experimental_ynn_fusion_type=-reduce` before JAX starts (first cell):
+# reductions then use one order, and the two agree to the last bit, as in the tests.
 
 # %%
 i = int(np.nonzero(A == 45.0)[0][0])
@@ -172,10 +175,10 @@ for k in ("mean_damage", "largest_remnant", "damage", "speeds", "sfd", "fragment
 #   members never communicate, so this scales with the number of devices.
 #
 # Here, with 2 emulated CPU devices, each runs 3 of the 6 members (on a GPU machine the same
-# code uses every GPU). The numbers agree with the unsharded batch up to the same kind of
-# amplified round-off as above (here up to ~1e-6 relative: each device now runs a batch of 3,
-# and XLA's CPU reductions sum in an order that depends on the batch size; the ynn flag above
-# removes that too).
+# code uses every GPU). Without the ynn flag the numbers would agree with the unsharded batch
+# only up to the same kind of amplified round-off as above (each device runs a batch of 3, and
+# XLA's CPU reductions sum in an order that depends on the batch size); with it they agree to
+# ~1e-16.
 #
 # **Several hosts:** start one process per host (or per GPU) and call, before anything else
 # touches JAX, `jax.distributed.initialize(coordinator_address="HOST0:1234",

@@ -79,8 +79,9 @@ PHYSICS = {
     "courant": Key(0.3, "", "Courant number (on h and the longitudinal sound speed + viscosity)", positive, NUM),
     "acceleration_limit": Key(0.25, "", "dt <= f sqrt(h/|a|); 0 = off", nonneg, NUM),
     "damage_limit": Key(0.35, "", "dt <= f (d + damage_floor)/(dd/dt) (miluphcuda's damage step, whose f is "
-                        "0.7; f damage_floor, the onset step, sets the seed's settled M_LR, converged at "
-                        "0.00175 and 8 % low at 0.0035, BENCHMARKS.md); 0 = off",
+                        "0.7 and floor 0.01: the seed's settled M_LR is 8-17 % low with f = 0.7 or "
+                        "floor 0.01, within 0.3 % of a 4x tighter rule at (0.35, 0.005), BENCHMARKS.md); "
+                        "0 = off",
                         nonneg, NUM),
     "damage_floor": Key(0.005, "", "d_min of the damage step, in d = D^(1/3): the step of a particle whose "
                         "cracks start to grow is f d_min/(dd/dt) (miluphcuda's damagemin 0.01)", positive, NUM),
